@@ -18,6 +18,7 @@ from hcdrnn.train.loop import (
     trajectory_windows,
     uses_dead_zone,
 )
+from hcdrnn.train.sweep import expand_trials, load_sweep, run_sweep
 
 __all__ = [
     "FORMAT_VERSION",
@@ -26,11 +27,14 @@ __all__ = [
     "Trainer",
     "build_from_checkpoint",
     "evaluate",
+    "expand_trials",
     "load_checkpoint",
+    "load_sweep",
     "load_toml",
     "make_trainer",
     "prepare_array",
     "resolve_config",
+    "run_sweep",
     "run_training",
     "save_checkpoint",
     "train_epoch",
