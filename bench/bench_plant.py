@@ -7,11 +7,11 @@ substeps), at batch 1 and at a large batch, beside a Python loop over samples.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
 
+from hcdrnn.errors import ArgumentParser, HcdrnnError, positive, report
 from hcdrnn.plant import default_params, inverse_dynamics, rk4_step
 from hcdrnn.plant.trajectories import HOME_POSE
 
@@ -32,16 +32,24 @@ def states(n: int):
     return q, torch.randn(n, 6, generator=g, dtype=torch.float64), torch.randn(n, 6, generator=g, dtype=torch.float64)
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1: one core)")
-    parser.add_argument("--batch", type=int, default=4096, help="large batch size (default %(default)s)")
-    parser.add_argument("--loop", type=int, default=256, help="samples in the Python-loop baseline")
-    parser.add_argument("--substeps", type=int, default=2, help="RK4 substeps per sample interval")
-    parser.add_argument("--dt", type=float, default=0.01)
+def main(argv: list[str] | None = None) -> int:
+    parser = ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=positive(int), default=1, help="torch threads (default 1: one core)")
+    parser.add_argument("--batch", type=positive(int), default=4096, help="large batch size (default %(default)s)")
+    parser.add_argument("--loop", type=positive(int), default=256, help="samples in the Python-loop baseline")
+    parser.add_argument("--substeps", type=positive(int), default=2, help="RK4 substeps per sample interval")
+    parser.add_argument("--dt", type=positive(float), default=0.01, help="sample interval in s (default %(default)s)")
     parser.add_argument("--compile", action="store_true",
                         help="also time torch.compile'd inverse dynamics (about 20 s of compilation)")
     args = parser.parse_args(argv)
+    try:
+        bench(args)
+    except HcdrnnError as exc:
+        return report(exc)
+    return 0
+
+
+def bench(args) -> None:
     torch.set_num_threads(args.threads)
     plant = default_params()
     force = torch.full((1, 6), 6.0, dtype=torch.float64)
@@ -74,4 +82,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

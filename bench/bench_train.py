@@ -16,11 +16,11 @@ and the ratio. One thread (``torch.set_num_threads(1)``) unless ``--threads`` sa
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
 
+from hcdrnn.errors import ArgumentParser, HcdrnnError, positive, report
 from hcdrnn.models import Windows, build_model
 from hcdrnn.optim import DeadZone, dead_zone_array_epoch, dead_zone_params
 from hcdrnn.optim.dead_zone import DeadZoneDeltas, DeadZoneTrace, DeadZoneWeights, dead_zone_update
@@ -76,14 +76,22 @@ def loop_baseline(array, windows: Windows, delta_init: float = 1e-4) -> int:
     return updates
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--streams", type=int, nargs="+", default=[1, 32, 64, 128])
-    p.add_argument("--steps", type=int, default=200, help="time steps of the batched runs")
-    p.add_argument("--loop-samples", type=int, default=40, help="samples of the loop baseline")
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--repeats", type=int, default=3, help="best of this many runs")
-    args = p.parse_args()
+def main(argv: list[str] | None = None) -> int:
+    p = ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--streams", type=positive(int), nargs="+", default=[1, 32, 64, 128])
+    p.add_argument("--steps", type=positive(int), default=200, help="time steps of the batched runs")
+    p.add_argument("--loop-samples", type=positive(int), default=40, help="samples of the loop baseline")
+    p.add_argument("--threads", type=positive(int), default=1)
+    p.add_argument("--repeats", type=positive(int), default=3, help="best of this many runs")
+    args = p.parse_args(argv)
+    try:
+        bench(args)
+    except HcdrnnError as exc:
+        return report(exc)
+    return 0
+
+
+def bench(args) -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     array = build_model("predictor_array_paper")
@@ -116,4 +124,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

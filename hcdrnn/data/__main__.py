@@ -8,11 +8,11 @@ import sys
 import time
 from pathlib import Path
 
-from hcdrnn.errors import HcdrnnError
+from hcdrnn.errors import ArgumentParser, ConfigError, DatasetError, HcdrnnError, report
 
 
 def get_args_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m hcdrnn.data", description=__doc__)
+    parser = ArgumentParser(prog="python -m hcdrnn.data", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     gen = sub.add_parser("generate", help="simulate the plant and write a dataset")
     gen.add_argument("--out", type=Path, default=Path("data/stewart.h5"), help="HDF5 file to write (default: %(default)s)")
@@ -30,11 +30,22 @@ def get_args_parser() -> argparse.ArgumentParser:
 
 
 def generate(args: argparse.Namespace) -> None:
-    from hcdrnn.data.dataset import save_dataset
+    from hcdrnn.data.dataset import CSV_SUFFIXES, HDF5_SUFFIXES, save_dataset
     from hcdrnn.data.generate import GeneratorConfig, generate_dataset
     from hcdrnn.plant.params import StewartParams, default_params
 
-    params = StewartParams.from_json(args.plant) if args.plant else default_params()
+    # Check the output names before the minutes of simulation, not after.
+    for path, suffixes, option in ((args.out, HDF5_SUFFIXES + CSV_SUFFIXES, "--out"), (args.csv, CSV_SUFFIXES, "--csv")):
+        if path is not None and path.suffix.lower() not in suffixes:
+            raise DatasetError(f"{path}: {option} needs a file name ending in {' or '.join(suffixes)}")
+        if path is not None and path.is_dir():
+            raise DatasetError(f"{path}: {option} is a directory, not a file name")
+    try:
+        params = StewartParams.from_json(args.plant) if args.plant else default_params()
+    except ConfigError as exc:  # name the file (from_json names it only when it cannot read it)
+        if str(args.plant) in str(exc):
+            raise
+        raise ConfigError(f"{args.plant}: {exc}") from exc
     cfg = GeneratorConfig(
         trajectories=args.trajectories,
         duration=args.duration,
@@ -67,9 +78,8 @@ def main(argv: list[str] | None = None) -> int:
             from hcdrnn.data.dataset import load_dataset
 
             print(load_dataset(args.file).format_summary())
-    except HcdrnnError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except (HcdrnnError, OSError) as exc:
+        return report(exc)
     return 0
 
 

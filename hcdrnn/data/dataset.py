@@ -139,6 +139,24 @@ class TrajectoryRecord:
         )
 
 
+class TrajectoryNotFoundError(DatasetError, KeyError):
+    """A trajectory the caller asked for by name is not in the dataset (a DatasetError and a KeyError)."""
+
+    __str__ = Exception.__str__  # KeyError's would quote the message
+
+
+class Trajectories(dict):
+    """``Dataset.trajectories``: a plain ``dict`` of name → record whose missing names raise a
+    :class:`TrajectoryNotFoundError` naming the file and the names that are there."""
+
+    source = "<memory>"
+
+    def __missing__(self, key: Any) -> TrajectoryRecord:
+        raise TrajectoryNotFoundError(
+            f"{self.source}: {_h5_label(str(key))}: no such trajectory; the dataset has {sorted(self)}"
+        )
+
+
 @dataclass
 class Dataset:
     """A plant, a sample time and named trajectories, with the generator's provenance."""
@@ -148,6 +166,10 @@ class Dataset:
     trajectories: dict[str, TrajectoryRecord]
     generator: dict = field(default_factory=dict)  # JSON-able: version, seed, command line, kinds, …
     format_version: int = FORMAT_VERSION
+
+    def __post_init__(self) -> None:
+        if isinstance(self.trajectories, dict) and not isinstance(self.trajectories, Trajectories):
+            self.trajectories = Trajectories(self.trajectories)
 
     def split(self, which: str) -> list[TrajectoryRecord]:
         """The trajectories of split ``which`` ("train" or "test"), in the dataset's order."""
@@ -605,6 +627,7 @@ def _load_hdf5(source: str) -> Dataset:
         trajectories = {name: _h5_record(f["trajectories"], name, source) for name in names}
     ds = Dataset(plant=plant, dt=dt, trajectories=trajectories, generator=generator, format_version=int(version))
     validate(ds, source)
+    ds.trajectories.source = source
     return ds
 
 
@@ -668,6 +691,7 @@ def _load_csv(source: str) -> Dataset:
         format_version=int(meta["format_version"]),
     )
     _validate(ds, source, _csv_label)
+    ds.trajectories.source = source
     return ds
 
 

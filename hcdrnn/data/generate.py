@@ -26,12 +26,19 @@ from tqdm.auto import tqdm
 
 from hcdrnn import __version__
 from hcdrnn.data.dataset import Dataset, TrajectoryRecord
-from hcdrnn.errors import ConfigError
+from hcdrnn.errors import ConfigError, WorkspaceError
 from hcdrnn.plant.dynamics import forward_dynamics, inverse_dynamics
 from hcdrnn.plant.kinematics import check_workspace, inverse_kinematics
 from hcdrnn.plant.params import StewartParams, default_params
 from hcdrnn.plant.simulate import check_dt, check_state, rk4_step
-from hcdrnn.plant.trajectories import PAPER_TRAJECTORIES, ExcitationConfig, Trajectory, random_excitation, time_grid
+from hcdrnn.plant.trajectories import (
+    HOME_POSE,
+    PAPER_TRAJECTORIES,
+    ExcitationConfig,
+    Trajectory,
+    random_excitation,
+    time_grid,
+)
 
 
 @dataclass(frozen=True)
@@ -54,6 +61,24 @@ class GeneratorConfig:
     excitation: ExcitationConfig = field(default_factory=ExcitationConfig)
 
     def __post_init__(self) -> None:
+        for name in ("trajectories", "seed", "substeps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"GeneratorConfig.{name} must be an int, got {value!r}")
+        for name in ("duration", "train_fraction", "feedback_bandwidth", "force_margin", "paper_step_rise",
+                     "paper_step_duration"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError(f"GeneratorConfig.{name} must be a finite number, got {value!r}")
+        for name in ("noise_amplitudes", "noise_bandwidths"):
+            values = getattr(self, name)
+            if not (isinstance(values, (tuple, list)) and values
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values)):
+                raise ConfigError(f"GeneratorConfig.{name} must be a non-empty sequence of finite numbers, got {values!r}")
+        if not isinstance(self.paper_paths, bool):
+            raise ConfigError(f"GeneratorConfig.paper_paths must be a bool, got {self.paper_paths!r}")
+        if not isinstance(self.excitation, ExcitationConfig):
+            raise ConfigError(f"GeneratorConfig.excitation must be an ExcitationConfig, got {type(self.excitation).__name__}")
         check_dt(self.dt)
         if self.trajectories < 1:
             raise ConfigError(f"trajectories must be ≥ 1, got {self.trajectories}")
@@ -65,6 +90,12 @@ class GeneratorConfig:
             raise ConfigError(f"train_fraction must be in (0, 1), got {self.train_fraction}")
         if min(self.noise_amplitudes) < 0 or min(self.noise_bandwidths) <= 0:
             raise ConfigError("noise amplitudes must be ≥ 0 and bandwidths > 0")
+        if self.feedback_bandwidth <= 0 or self.force_margin < 0:
+            raise ConfigError(f"feedback_bandwidth must be > 0 and force_margin ≥ 0, got {self.feedback_bandwidth}, "
+                              f"{self.force_margin}")
+        if self.paper_step_rise <= 0 or self.paper_step_duration <= 0:
+            raise ConfigError(f"paper_step_rise and paper_step_duration must be > 0, got {self.paper_step_rise}, "
+                              f"{self.paper_step_duration}")
 
 
 def _force_bounds(params: StewartParams) -> tuple[float, float]:
@@ -78,13 +109,15 @@ def feasible_paths(params: StewartParams, cfg: GeneratorConfig, generator: torch
     and feed-forward forces at least ``force_margin`` inside the force bounds. Drawn in batches."""
     lo, hi = _force_bounds(params)
     kept: list[Trajectory] = []
-    count, attempts = 0, 0
+    count, attempts, drawn, outside = 0, 0, 0, 0
     while count < cfg.trajectories:
         attempts += 1
         if attempts > 50:
             raise ConfigError(
-                f"could not draw {cfg.trajectories} feasible paths on this plant in 50 batches: "
-                "reduce the excitation box or acceleration limits"
+                f"could not draw {cfg.trajectories} feasible paths on this plant in 50 batches: of {drawn} drawn, "
+                f"{outside} left the workspace (leg-length limits) and {drawn - outside - count} needed forces "
+                f"outside [{lo + cfg.force_margin}, {hi - cfg.force_margin}] N; reduce the excitation box "
+                "(ExcitationConfig.half_width) or acceleration limits (max_accel)"
             )
         cand = random_excitation(2 * cfg.trajectories, duration, cfg.dt, config=cfg.excitation, generator=generator)
         length, _ = inverse_kinematics(cand.pose, params)
@@ -93,6 +126,7 @@ def feasible_paths(params: StewartParams, cfg: GeneratorConfig, generator: torch
             ok &= (length >= params.leg_length_min).all(-1).all(-1)
         if params.leg_length_max is not None:
             ok &= (length <= params.leg_length_max).all(-1).all(-1)
+        drawn, outside = drawn + len(ok), outside + int((~ok).sum())
         ff = inverse_dynamics(cand.pose[ok], cand.pose_dot[ok], cand.pose_ddot[ok], params)
         inside = ((ff >= lo + cfg.force_margin) & (ff <= hi - cfg.force_margin)).all(-1).all(-1)
         idx = ok.nonzero().squeeze(-1)[inside]
@@ -205,7 +239,15 @@ def generate_dataset(
     if paper and n_steps > n_excitation:
         paper, _ = _paper_references(cfg, duration)
     for p in paper:
-        check_workspace(p.pose, params)
+        try:
+            check_workspace(p.pose, params)
+        except WorkspaceError as exc:
+            raise WorkspaceError(f"the paper's path {p.name!r} leaves this plant's workspace: {exc}") from exc
+    try:  # every random path starts at rest at the home pose
+        check_workspace(torch.tensor(HOME_POSE, dtype=torch.float64), params)
+    except WorkspaceError as exc:
+        raise WorkspaceError(f"the home pose {list(HOME_POSE)}, where every random path starts, is outside this "
+                             f"plant's workspace: {exc}") from exc
     refs = feasible_paths(params, cfg, gen, duration)
     n = refs.pose.shape[0]
     n_train = min(max(1, round(cfg.train_fraction * n)), n - 1) if n > 1 else 1

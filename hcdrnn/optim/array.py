@@ -86,7 +86,7 @@ def dead_zone_array_epoch(
             window = Windows(*(w[:, t] for w in windows))
             error, state = dead_zone_array_step(array, optimizer, window, state, teacher_forcing=teacher_forcing)
             total += error.abs().mean(0)
-        return total / steps
+        return total / max(steps, 1)  # T = 0: zeros, not 0/0
     lengths = [int(n) for n in lengths]
     if len(lengths) != windows.forces.shape[0] or any(a < b for a, b in zip(lengths, lengths[1:])):
         raise ValueError(f"lengths must give one non-increasing count per stream, got {lengths}")

@@ -11,7 +11,8 @@ Per network, with error ``e = e_p = y − ŷ``, hidden output ``γ``, ``F' = 1 �
   ``W^D_i += 2μ_D F'_min e φ_i Γ_iᵀ / (1 + φ_i²‖Γ_i‖²)``;  ``Δ^D_i += 2μ_Δ F'_min |e| / (same)``
 
 Every denominator is ``1 + (a square) ≥ 1`` (the paper's ``1 − …`` can vanish, NOTES §3), so the
-rules never divide by zero. All three layers use the weights from before the step. Gradients are
+rules never divide by zero; an empty batch (``B = 0``) leaves everything unchanged instead of taking
+the mean of nothing. All three layers use the weights from before the step. Gradients are
 one-step: Γ is treated as a constant.
 
 **Mini-batches.** The rules are online (one sample at a time). A batch of ``B`` samples (in practice,
@@ -92,6 +93,8 @@ def dead_zone_update(
     The new weights and dead zones (new tensors; the inputs are not modified).
     """
     e, x, gamma, ctx = trace
+    if e.shape[0] == 0:  # no samples: no update (the batch mean over nothing would be 0/0 = NaN)
+        return DeadZoneWeights(*(w.clone() for w in weights)), DeadZoneDeltas(*(d.clone() for d in deltas))
     ae = e.abs()  # (B, G)
     f_prime = 1.0 - gamma.square()  # (B, G, n)
     f_min = f_prime.amin(-1).clamp_min(F_PRIME_FLOOR)  # (B, G)

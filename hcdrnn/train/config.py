@@ -55,6 +55,9 @@ class TrainConfig(ModelConfig):
     # windows per chunk (streams > 1); 0 = auto: dead-zone members the shortest chunks that fit the
     # training set into <= streams streams, Adam members 64
     chunk: int = 0
+    # divergence guard: training stops (DivergenceError) when any trainable weight exceeds this in
+    # magnitude, or any loss, weight or MSE is NaN/inf; trained zoo weights stay below ~20; inf disables
+    max_abs_weight: float = 1e4
 
     def validate(self) -> None:
         if self.epochs < 0:
@@ -63,6 +66,8 @@ class TrainConfig(ModelConfig):
             raise ConfigError(f"TrainConfig.streams must be >= 1, got {self.streams}")
         if self.chunk < 0:
             raise ConfigError(f"TrainConfig.chunk must be >= 0 (0 = auto), got {self.chunk}")
+        if not self.max_abs_weight > 0.0:
+            raise ConfigError(f"TrainConfig.max_abs_weight must be > 0 (inf disables the check), got {self.max_abs_weight}")
         for name in ("lr_out", "lr_in", "lr_ctx", "lr_delta", "delta_init", "lr", "ridge", "t_a", "eps"):
             if not getattr(self, name) >= 0.0:
                 raise ConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")

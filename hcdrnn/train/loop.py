@@ -16,8 +16,15 @@
 * Evaluation never chunks: each trajectory runs whole from a fresh state (``streams > 1``: up to ``B``
   trajectories as one padded, masked batch), so the MSE does not depend on ``streams``.
 * Each epoch evaluates the train and test MSE per step ``k`` and output ``j``, in normalised pose
-  units (pose divided by its training spread), writes ``last.pt`` and, on a new best test MSE,
-  ``best.pt``.
+  units (pose divided by its training spread), writes ``best.pt`` on a new best test MSE, then
+  ``last.pt`` (that order: a crash between the two leaves ``last.pt`` one epoch behind, and the resumed
+  run redoes that epoch and rewrites ``best.pt`` identically).
+* Before anything is logged or saved, :func:`check_divergence` stops the run with a
+  :class:`~hcdrnn.errors.DivergenceError` on a non-finite loss, MSE, weight or dead zone, or a weight
+  above ``max_abs_weight``: the checkpoints on disk stay those of the last good epoch.
+* Resume is exact (docs/reliability.md): weights, optimizer and annealer state, RNG states, the
+  epoch counter, the best score and the history come from the checkpoint; the data order is a pure
+  function of ``(seed, epoch)``; TensorBoard purges the steps after the checkpoint's epoch.
 """
 
 from __future__ import annotations
@@ -33,14 +40,15 @@ from torch import Tensor
 from tqdm import tqdm
 
 from hcdrnn.data import Dataset, TrajectoryRecord
-from hcdrnn.errors import ConfigError
+from hcdrnn.errors import ConfigError, DivergenceError
 from hcdrnn.models import DRNN, HCDRNN, PredictorArray, Windows, build_model, make_windows
 from hcdrnn.optim import ChaosAnnealer, DeadZone, dead_zone_array_epoch, dead_zone_params
-from hcdrnn.train.checkpoint import FORMAT_VERSION, normalisation_of, save_checkpoint
+from hcdrnn.train.checkpoint import FORMAT_VERSION, normalisation_of, remove_stale_temps, save_checkpoint
 from hcdrnn.train.config import TrainConfig
 
 __all__ = [
     "Trainer",
+    "check_divergence",
     "chunk_length",
     "chunk_windows",
     "evaluate",
@@ -276,6 +284,54 @@ def evaluate(array: PredictorArray, windows: Sequence[Windows], streams: int = 1
     return None if total is None else (total / count).cpu()
 
 
+def check_divergence(
+    trainer: Trainer, epoch: int, losses: dict[str, Any], max_abs_weight: float, last_good: str = "",
+) -> None:
+    """Raise :class:`~hcdrnn.errors.DivergenceError` (one line naming the epoch and the parameter) if
+    a weight or dead zone of ``trainer`` is NaN/inf, a trainable weight exceeds ``max_abs_weight`` in
+    magnitude, or one of ``losses`` (name -> float, tensor or None) is not finite.
+
+    ``epoch`` is 1-based; ``last_good`` is appended to the message (where the last good checkpoint is).
+    """
+    array = trainer.array
+    tail = f"; {last_good}" if last_good else ""
+    params = dict(array.named_parameters())
+    names = {id(p): n for n, p in params.items()}
+    with torch.no_grad():
+        for name, t in array.state_dict().items():
+            if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+                bad = int((~torch.isfinite(t)).sum())
+                raise DivergenceError(
+                    f"training diverged at epoch {epoch}: {bad} of {t.numel()} values of {name!r} are NaN/inf{tail}"
+                )
+        for p, st in trainer.optimizer.state.items():
+            for key, v in st.items():
+                if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all()):
+                    raise DivergenceError(
+                        f"training diverged at epoch {epoch}: optimizer state {key!r} of "
+                        f"{names.get(id(p), '?')!r} is NaN/inf{tail}"
+                    )
+        for name, p in params.items():
+            if p.requires_grad and p.numel():
+                big = float(p.detach().abs().max())
+                if big > max_abs_weight:
+                    raise DivergenceError(
+                        f"training diverged at epoch {epoch}: max |w| of {name!r} is {big:.3g} > "
+                        f"max_abs_weight = {max_abs_weight:g}{tail}"
+                    )
+    for what, value in losses.items():
+        if value is None:
+            continue
+        v = torch.as_tensor(value, dtype=torch.float64)
+        if not bool(torch.isfinite(v).all()):
+            where = "the weights are finite"
+            n_out = array.config.n_outputs
+            if v.ndim in (1, 2) and v.numel() == array.config.hp * n_out:  # per network g, or (H_p, n_out)
+                g = int((~torch.isfinite(v.reshape(-1))).nonzero()[0])
+                where += f"; first bad network: step k={g // n_out + 1}, output j={g % n_out}"
+            raise DivergenceError(f"training diverged at epoch {epoch}: {what} is not finite ({where}){tail}")
+
+
 def _scalar_hparams(config: dict[str, Any]) -> dict[str, Any]:
     flat: dict[str, Any] = {"model_name": config["model_name"]}
     for sec in ("model", "train"):
@@ -394,12 +450,16 @@ def run_training(
         best = float(resume["metrics"].get("best_test_mse", math.inf))
         _set_rng_states(resume["rng"])
 
+    out_dir = Path(out_dir)
+    if out_dir.is_dir():
+        remove_stale_temps(out_dir)  # left by a crash inside save_checkpoint
     writer = None
     if logdir is not None:
         from torch.utils.tensorboard import SummaryWriter
 
-        writer = SummaryWriter(str(logdir), purge_step=start + 1 if resume is not None else None)
-    out_dir = Path(out_dir)
+        # steps run from 1; the purge hides events a killed run logged after its last checkpoint
+        # (and, for a fresh start, those of an earlier run in the same logdir)
+        writer = SummaryWriter(str(logdir), purge_step=start + 1)
     last: dict[str, Any] = history[-1] if history else {}
     bar = tqdm(range(start, cfg.epochs), desc=config["model_name"], unit="epoch", disable=not progress,
                initial=start, total=cfg.epochs)
@@ -412,7 +472,15 @@ def run_training(
                 order = torch.randperm(len(train_w), generator=gen).tolist()
             stats = train_epoch(trainer, train_w, order)
             rate = stats["samples"] / max(time.perf_counter() - t0, 1e-9)
+            if epoch > start:
+                good = f"the last good checkpoint is {out_dir / 'last.pt'} (epoch {epoch}), left unchanged"
+            else:
+                good = "the resumed checkpoint is left unchanged" if resume is not None else "no checkpoint was written"
+            losses = {"the training loss": stats["loss"], "the mean |e| per network": stats["mean_abs_error"]}
+            check_divergence(trainer, epoch + 1, losses, cfg.max_abs_weight, good)
             train_mse, test_mse = evaluate(array, train_w, cfg.streams), evaluate(array, test_w, cfg.streams)
+            check_divergence(trainer, epoch + 1, {"the train MSE": train_mse, "the test MSE": test_mse},
+                             cfg.max_abs_weight, good)
             score = float((test_mse if test_mse is not None else train_mse).mean())
             improved = score < best
             best = min(best, score)
@@ -444,9 +512,11 @@ def run_training(
                 "dataset_fingerprint": fingerprint,
                 "rng": _rng_states(),
             }
-            save_checkpoint(out_dir / "last.pt", ckpt)
-            if improved:
+            if writer is not None:
+                writer.flush()  # the events up to this epoch are on disk before the checkpoint says so
+            if improved:  # best first: see the module docstring
                 save_checkpoint(out_dir / "best.pt", ckpt)
+            save_checkpoint(out_dir / "last.pt", ckpt)
             post = {"samples/s": f"{rate:.0f}", "mse": f"{score:.3g}"}
             if stats["a"] is not None:
                 post["a"] = f"{stats['a']:.3g}"
