@@ -93,6 +93,65 @@ def test_gauss_newton_on_linear_plant_matches_least_squares(ys):
     np.testing.assert_allclose(float(res.cost[0]), 0.8 * e @ e + 0.2 * (du**2).sum(), rtol=1e-9)
 
 
+def _riccati_first_move(A, B, x0, u_prev, horizon, rho1, rho2):
+    """First force of the finite-horizon LQR with a Δu penalty, by the backward Riccati recursion.
+
+    Augmented state ``z = [x; u(t−1)]``, input ``v = Δu``: ``z⁺ = F z + G v``; stage cost
+    ``ρ2‖v‖² + ρ1‖x⁺‖²``. Dynamic programming, independent of the NMPC's least-squares formulation.
+    """
+    n = A.shape[0]
+    F = np.block([[A, B], [np.zeros((n, n)), np.eye(n)]])
+    G = np.vstack([B, np.eye(n)])
+    Q = np.diag(np.r_[np.ones(n), np.zeros(n)])
+    S = np.zeros((2 * n, 2 * n))
+    for _ in range(horizon):
+        P = rho1 * Q + S
+        K = np.linalg.solve(rho2 * np.eye(n) + G.T @ P @ G, G.T @ P @ F)
+        S = F.T @ P @ F - F.T @ P @ G @ K
+    return u_prev - K @ np.r_[x0, u_prev]
+
+
+@pytest.mark.parametrize("horizon", [1, 4, 12])
+def test_nmpc_on_a_linear_state_space_plant_matches_the_lqr_solution(horizon):
+    """Unconstrained, H_u = H_p: the NMPC's first move is the finite-horizon LQR's (Riccati recursion)."""
+    g = np.random.default_rng(3)
+    A = 0.9 * np.linalg.qr(g.standard_normal((6, 6)))[0]  # stable, oscillatory
+    B = 0.1 * g.standard_normal((6, 6)) + 0.05 * np.eye(6)
+    x0, u_prev = g.standard_normal(6), g.standard_normal(6)
+    pred = LinearPredictor([torch.tensor(A)], [torch.tensor(B)], hp=horizon)  # x(t+1) = A x(t) + B u(t)
+    pred.reset(1)
+    pred.observe(meas(x0, u_prev), torch.tensor(u_prev).reshape(1, 6))
+    prob = NMPCProblem(pred, hp=horizon, hu=horizon, solver="gauss_newton", y_scale=1.0, **UNBOUNDED)
+    res = prob.solve(torch.zeros(1, horizon, 6, dtype=D), torch.tensor(u_prev)[None])
+    want = _riccati_first_move(A, B, x0, u_prev, horizon, 0.8, 0.2)
+    np.testing.assert_allclose(res.U[0, 0].numpy(), want, atol=1e-6, rtol=0)  # LM damping λ = 1e-9
+
+
+@pytest.mark.parametrize("u_lim", [5.0, 0.5])
+def test_gauss_newton_reaches_the_constrained_qp_optimum(u_lim):
+    """Rate limits active on a linear model (and the force box too, for u_lim = 0.5): the active-set
+    Gauss–Newton step reaches the optimum of the constrained QP as solved by IPOPT (the optional
+    CasADi extra)."""
+    gap = 1e-7
+    ca = pytest.importorskip("casadi")
+    pred, R, u_prev, phi, gam = _linear_case()
+    u_prev = np.clip(u_prev, -0.5, 0.5)
+    R = R * 10  # far targets: limits bind
+    bounds = dict(u_min=-u_lim, u_max=u_lim, du_max=0.3, y_min=(-math.inf,) * 6, y_max=(math.inf,) * 6)
+    prob = NMPCProblem(pred, solver="gauss_newton", y_scale=0.05, iterations=20, **bounds)
+    res = prob.solve(torch.tensor(R)[None], torch.tensor(u_prev)[None])
+    U = ca.MX.sym("U", 12)
+    e = (ca.DM(R.ravel()) - ca.DM(phi) - ca.DM(gam) @ U) / 0.05
+    du = U - ca.vertcat(ca.DM(u_prev), U[:6])
+    nlp = {"x": U, "f": 0.8 * ca.sumsqr(e) + 0.2 * ca.sumsqr(du), "g": du}
+    solver = ca.nlpsol("qp", "ipopt", nlp, {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12})
+    sol = solver(x0=np.tile(u_prev, 2), lbx=-u_lim, ubx=u_lim, lbg=-0.3, ubg=0.3)
+    best = float(sol["f"])
+    assert solver.stats()["success"]
+    assert np.abs(np.array(sol["g"])).max() > 0.3 - 1e-6  # a rate limit is active
+    assert best * (1 - 1e-9) <= float(res.cost[0]) <= best * (1 + gap)
+
+
 def test_paper_solver_converges_to_its_fixed_point():
     """ΔU = ηρ1/(1+ηρ2)·Jᵀ(R−Ŷ) has the tracking least-squares optimum as fixed point (ρ2 only damps)."""
     pred, R, u_prev, phi, gam = _linear_case()
@@ -278,6 +337,36 @@ def test_solver_failure_holds_the_last_input():
     forces, info = ctl.step(meas(HOME, last), window(HOME.expand(1, 3, 6)))
     torch.testing.assert_close(forces, last)
     assert info.fallback and "model failure" in info.extra["error"]
+
+
+class _NaNRow(_Broken):
+    """Predicts NaN for batch row 1 while ``bad`` is set, a constant pose otherwise."""
+
+    bad = True
+
+    def predict(self, forces):
+        y = forces[..., :1].expand(*forces.shape) * 0 + HOME
+        if self.bad:
+            y = y.clone()
+            y[..., 1, :, :] = math.nan
+        return y
+
+
+def test_non_finite_prediction_holds_that_row_and_keeps_counting():
+    model = _NaNRow()
+    ctl = NMPCController(NMPCProblem(model, solver="gauss_newton"))
+    ctl.reset(2)
+    last = torch.tensor([[7.0] * 6, [9.0] * 6], dtype=D)
+    for step in range(3):
+        forces, info = ctl.step(meas(HOME.expand(2, 6), last), window(HOME.expand(2, 3, 6) + 0.01))
+        assert info.fallback and info.extra["fallback_rows"] == 1
+        torch.testing.assert_close(forces[1], last[1])  # the bad row holds u(t−1)
+        assert bool(torch.isfinite(forces).all()) and float((forces - last).abs().max()) <= 2.0 + 1e-12
+        last = forces
+    assert ctl.fallbacks == 3
+    model.bad = False  # the model recovers: the controller plans again for every row
+    forces, info = ctl.step(meas(HOME.expand(2, 6), last), window(HOME.expand(2, 3, 6) + 0.01))
+    assert not info.fallback and ctl.fallbacks == 3
 
 
 def test_plant_predictor_safety_on_extreme_measurements():

@@ -28,16 +28,21 @@ It relies on batch rows being independent and on predictors broadcasting extra l
   units (with no output-bound violation this is ``ηρ₁/(1 + ηρ₂) Jᵀ(R − Ŷ)``), ``K`` iterations (default 1,
   Algorithm 1), each projected. Its fixed point is a stationary point of the tracking (and bound)
   term alone: ``ρ₂`` only damps the step, it does not penalise Δu.
-* ``"gauss_newton"``: projected Gauss–Newton on the residual vector of ``J`` (Levenberg–Marquardt
-  damping ``damping``), solved by least squares, then a backtracking line search on the true cost
-  (Armijo against the Gauss–Newton model of the projected step). Default 10 iterations.
+* ``"gauss_newton"``: constrained Gauss–Newton (SQP on the residual vector of ``J``, with
+  Levenberg–Marquardt damping ``damping``): each iteration minimises the Gauss–Newton model exactly
+  over the force box and the rate limits (a small primal active-set solve, 12 variables for
+  ``H_u = 2``; :meth:`NMPCProblem._active_set_step`), then a backtracking line search on the true
+  cost (Armijo against the model decrease). Default 10 iterations; the experiments run 1 per
+  sample (the real-time iteration). ``bench/bench_nmpc.py`` compares it with IPOPT on the same
+  problems.
 
 Both warm-start from the previous solution shifted by one sample (last row repeated).
 
 **Projection.** Row by row along the horizon, ``u(t+j)`` is clipped to
 ``[max(u_min, u(t+j−1) − Δu_max), min(u_max, u(t+j−1) + Δu_max)]``; since ``u(t−1)`` is first put inside
 the box, each interval is non-empty and the result lies in both the box and the rate set. (It is a
-feasibility map, not the Euclidean projection onto their intersection.)
+feasibility map, not the Euclidean projection onto their intersection.) Legs in ``fixed_forces`` are
+held at ``u(t−1)`` (the paper's "link 1 only" variant is ``fixed_forces=(2, 3, 4, 5, 6)``).
 """
 
 from __future__ import annotations
@@ -97,6 +102,9 @@ class NMPCProblem:
     tol: float = 1e-6  # convergence: model-vs-true cost mismatch relative to 1 + J, or step (N) [J]
     damping: float = 1e-9  # Levenberg–Marquardt λ (scaled units), tiny: ρ₂DᵀD already regularises [J]
     max_backtracks: int = 12
+    # legs (1-based) whose force is not optimised but held at u(t−1): the paper's "link 1 only" ablation
+    # is fixed_forces=(2, 3, 4, 5, 6) (NOTES §6); empty: all six forces are decision variables
+    fixed_forces: Sequence[int] = ()
     _bounds: dict = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -119,6 +127,12 @@ class NMPCProblem:
         bad = (b["u_min"] > b["u_max"]).any() | (b["du_max"] <= 0).any() | (b["y_min"] > b["y_max"]).any()
         if bool(bad):
             raise ConfigError("need u_min <= u_max, du_max > 0 and y_min <= y_max")
+        fixed = sorted(set(int(leg) for leg in self.fixed_forces))
+        if any(not 1 <= leg <= 6 for leg in fixed) or len(fixed) == 6:
+            raise ConfigError(f"fixed_forces must be distinct legs 1..6 leaving at least one free, got {self.fixed_forces}")
+        self.fixed_forces = tuple(fixed)
+        b["free"] = torch.ones(6, dtype=torch.bool)
+        b["free"][[leg - 1 for leg in fixed]] = False
         self._bounds = b
 
     # ------------------------------------------------------------------------------ pieces
@@ -142,7 +156,7 @@ class NMPCProblem:
         for j in range(U.shape[1]):
             lo = torch.maximum(b["u_min"], prev - b["du_max"])
             hi = torch.minimum(b["u_max"], prev + b["du_max"])
-            u = torch.where(torch.isnan(U[:, j]), prev, U[:, j])
+            u = torch.where(torch.isnan(U[:, j]) | ~b["free"], prev, U[:, j])  # fixed legs hold u(t−1)
             prev = torch.minimum(torch.maximum(u, lo), hi)
             rows.append(prev)
         return torch.stack(rows, dim=1)
@@ -190,7 +204,10 @@ class NMPCProblem:
         a_e = -math.sqrt(self.rho1) / self.y_scale * jac
         a_d = (math.sqrt(self.rho2) / self.u_scale * d).expand(jac.shape[0], n, n)
         a_w = math.sqrt(self.rho_y) / self.y_scale * active.unsqueeze(-1).to(jac.dtype) * jac
-        return torch.cat([a_e, a_d, a_w], dim=1)
+        a = torch.cat([a_e, a_d, a_w], dim=1)
+        if self.fixed_forces:  # held legs are no decision variables: no columns, so no step along them
+            a = a * self._bounds["free"].repeat(n // 6).to(a.dtype)
+        return a
 
     # ------------------------------------------------------------------------------ solve
     def solve(self, reference: Tensor, u_prev: Tensor, initial_guess: Tensor | None = None) -> NMPCResult:
@@ -236,6 +253,101 @@ class NMPCProblem:
             Y = self.predict(U)
         return U, Y, it, converged
 
+    def _least_squares(self, A: Tensor, r: Tensor) -> Tensor:
+        """``argmin_δ ‖r + A δ‖² + λ‖δ‖²`` (B, n), by least squares on the stacked system."""
+        batch, n = A.shape[0], A.shape[-1]
+        lm = math.sqrt(self.damping) * torch.eye(n, dtype=A.dtype).expand(batch, n, n)
+        rhs = torch.cat([-r, torch.zeros(batch, n, dtype=r.dtype)], dim=1).unsqueeze(-1)
+        return torch.linalg.lstsq(torch.cat([A, lm], dim=1), rhs).solution.squeeze(-1)
+
+    def _active_set_step(self, U: Tensor, r: Tensor, A: Tensor, u_prev: Tensor, rounds: int = 10) -> Tensor:
+        """A feasible Gauss–Newton step ``δ`` (B, H_u, 6): the minimiser of the model
+        ``‖r + A δ‖² + λ‖δ‖²`` over the force box *and* the rate limits.
+
+        Both are linear constraints ``l ≤ C δ ≤ h`` on the step, ``C = [D; I]``: the increments
+        ``D (U + δ) − u(t−1) e₀`` within ``±Δu_max`` and ``U + δ`` within ``[u_min, u_max]``. The model
+        is solved on them by a primal active-set method from ``δ = 0`` (``U`` is feasible), batched
+        over rows: each round solves the equality-constrained model on the working set (null-space
+        form: ``δ = δ_p + P y``, ``P`` the projector onto the working rows' null space, ``y`` by
+        :meth:`_least_squares` on ``A P``), then moves towards that minimiser up to the first
+        constraint it would cross (added to the working set) or, unblocked, drops the working
+        constraint with the most wrongly signed multiplier; a row stops when every multiplier has
+        the right sign (the exact constrained minimiser). Every round keeps ``δ`` feasible and the
+        model non-increasing, so a row stopped by ``rounds`` still gets a feasible descent step.
+
+        The working set starts from the constraints active at ``δ = 0`` that the steepest descent
+        pushes against, kept linearly independent (on a leg, working rows form a graph on
+        ``ground, 0 … H_u−1``; a box row is skipped where rate rows already tie its sample to the
+        ground); constraints added later are independent of the working set by construction (they
+        block a direction in its null space). Held legs (``fixed_forces``) have no columns in ``A``
+        and no constraint rows: their step is 0. The feasible set is convex, so ``U + α δ`` stays
+        feasible for ``α ≤ 1`` (the line search).
+        """
+        batch, n = A.shape[0], A.shape[-1]
+        b, dt = self._bounds, A.dtype
+        hu, m = n // 6, 2 * n
+        eye = torch.eye(n, dtype=dt)
+        D = eye - torch.diag(torch.ones(n - 6, dtype=dt), -6)  # increments v = D U − [u(t−1); 0]
+        C = torch.cat([D, eye])  # constraint rows (2n, n): rates, then box
+        CCt = C @ C.T
+        Uf = U.flatten(1)
+        v = Uf @ D.T - torch.cat([u_prev, torch.zeros(batch, n - 6, dtype=dt)], 1)
+        du = b["du_max"].repeat(hu)
+        lo = torch.cat([-du - v, b["u_min"].repeat(hu) - Uf], 1).clamp(max=0)  # (B, 2n) bounds of C δ; δ = 0 feasible
+        hi = torch.cat([du - v, b["u_max"].repeat(hu) - Uf], 1).clamp(min=0)
+        use = b["free"].repeat(2 * hu)  # held legs: no constraint rows
+        rel = max(1e-12, 64 * torch.finfo(dt).eps)  # activity and blocking tolerance (relative)
+        scale = 1.0 + torch.maximum(Uf.abs().amax(1), u_prev.abs().amax(1)).unsqueeze(-1)  # N (bounds may be ±inf)
+        g0 = (A.transpose(1, 2) @ r.unsqueeze(-1)).squeeze(-1)  # ½∇ of the model at δ = 0
+        H = A.transpose(1, 2) @ A + self.damping * eye
+        slope = g0 @ C.T
+        # the working set at δ = 0 (state −1: at the lower bound, +1: at the upper one, 0: off)
+        state = torch.where(use & (lo >= -rel * scale) & (slope > 0), -1, 0)
+        state = torch.where(use & (hi <= rel * scale) & (lo < -rel * scale) & (slope < 0), 1, state)
+        grounded = torch.zeros(batch, 6, dtype=torch.bool)  # independence: scan each leg's chain
+        for j in range(hu):
+            rate, box = slice(6 * j, 6 * j + 6), slice(n + 6 * j, n + 6 * j + 6)
+            grounded = (grounded if j else torch.ones_like(grounded)) & (state[:, rate] != 0)
+            state[:, box] = torch.where(grounded, 0, state[:, box])
+            grounded = grounded | (state[:, box] != 0)
+        delta = torch.zeros(batch, n, dtype=dt)
+        c = torch.zeros(batch, m, dtype=dt)  # C δ
+        done = torch.zeros(batch, dtype=torch.bool)
+        rows = torch.arange(m)
+        for _ in range(rounds):
+            work = (state != 0).to(dt)
+            Cm = C * work.unsqueeze(-1)  # working rows; the others 0
+            G = CCt * (work.unsqueeze(-1) * work.unsqueeze(1)) + torch.diag_embed(1.0 - work)  # C_W C_Wᵀ, 1 off it
+            target = torch.where(state < 0, lo, torch.where(state > 0, hi, 0.0))
+            X = torch.linalg.solve_ex(G, torch.cat([Cm, target.unsqueeze(-1)], -1), check_errors=False)[0]
+            GC = X[..., :n]  # (B, 2n, n)
+            P = eye - Cm.transpose(1, 2) @ GC  # projector onto the null space of C_W
+            dp = (Cm.transpose(1, 2) @ X[..., n:]).squeeze(-1)  # C_W δ_p = the bounds
+            y = self._least_squares(A @ P, r + (A @ dp.unsqueeze(-1)).squeeze(-1))
+            p = dp + (P @ y.unsqueeze(-1)).squeeze(-1) - delta  # towards the working set's minimiser
+            q = p @ C.T  # (B, 2n)
+            eps = rel * (1.0 + p.abs().amax(1, keepdim=True))
+            room = torch.where(q < 0, c - lo, hi - c).clamp(min=0)
+            ratio = torch.where(use & (state == 0) & (q.abs() > eps), room / q.abs().clamp(min=eps), math.inf)
+            alpha, block = ratio.min(1)
+            blocked = (alpha < 1) & ~done
+            alpha = torch.where(done, 0.0, alpha.clamp(max=1.0)).unsqueeze(-1)
+            delta, c = delta + alpha * p, c + alpha * q
+            hit = (rows == block.unsqueeze(-1)) & blocked.unsqueeze(-1)
+            state = torch.where(hit, torch.where(q < 0, -1, 1), state)
+            # unblocked rows sit at the working set's minimiser: the multipliers of ½∇ = C_Wᵀ ν must
+            # be ≥ 0 on lower bounds and ≤ 0 on upper ones; drop the worst offender
+            grad = g0 + (H @ delta.unsqueeze(-1)).squeeze(-1)
+            wrong = state * (GC @ grad.unsqueeze(-1)).squeeze(-1)  # > 0: wrongly signed
+            worst, drop = wrong.max(1)
+            check = ~blocked & ~done
+            release = check & (worst > max(1e-9, 1e3 * torch.finfo(dt).eps) * (1.0 + grad.abs().amax(1)))
+            state = torch.where((rows == drop.unsqueeze(-1)) & release.unsqueeze(-1), 0, state)
+            done = done | (check & ~release)
+            if bool(done.all()):
+                break
+        return self.project(U + delta.reshape(U.shape), u_prev) - U
+
     def _gauss_newton(self, U: Tensor, R: Tensor, u_prev: Tensor) -> tuple[Tensor, Tensor, int, Tensor]:
         batch, n = U.shape[0], U.shape[1] * 6
         converged = torch.zeros(batch, dtype=torch.bool)
@@ -247,9 +359,7 @@ class NMPCProblem:
             A = self._residual_jacobian(jac, active)  # (B, m, n)
             ok = torch.isfinite(A).flatten(1).all(1) & torch.isfinite(r).all(1)
             A, r = torch.where(ok[:, None, None], A, 0.0), torch.where(ok[:, None], r, 0.0)
-            lm = math.sqrt(self.damping) * torch.eye(n, dtype=A.dtype).expand(batch, n, n)
-            rhs = torch.cat([-r, torch.zeros(batch, n, dtype=r.dtype)], dim=1).unsqueeze(-1)
-            delta = torch.linalg.lstsq(torch.cat([A, lm], dim=1), rhs).solution.squeeze(-1).reshape(U.shape)
+            delta = self._active_set_step(U, r, A, u_prev, rounds=4 * n)  # ≤ n adds, and the drops
             full = U + delta
             done = converged | ~ok
             U_new, Y_new, step_converged = U.clone(), Y.clone(), torch.zeros(batch, dtype=torch.bool)
@@ -285,10 +395,12 @@ class NMPCProblem:
                 accepted |= good
                 if bool((accepted | done).all()):
                     break
-            # a row with no acceptable step (or a tiny model decrease) is at a (projected) stationary point
+            # a row with no acceptable step and a tiny model decrease is at a constrained stationary point
+            # (the step minimises the model over the feasible set, so the decrease is ≥ 0 up to rounding;
+            # a clearly negative one is a failed step, not convergence)
             stalled = ~accepted & ~done & ok
             full_model = (r + (A @ delta.flatten(1).unsqueeze(-1)).squeeze(-1)).square().sum(1)
-            tiny = cost0 - full_model <= self.tol * (1 + cost0)
+            tiny = (cost0 - full_model).abs() <= self.tol * (1 + cost0)
             converged = converged | step_converged | (stalled & tiny)
             finished = converged | ~ok | stalled
             U, Y = U_new, Y_new
@@ -307,8 +419,9 @@ class NMPCController:
 
     The forces returned are always finite, inside ``[u_min, u_max]`` and within ``Δu_max`` of
     ``u(t−1)``: rows whose measurement, reference, predictions or solution are non-finite, and all
-    rows when the solver raises, hold ``u(t−1)`` (``StepInfo.fallback``; the reason in
-    ``info.extra["error"]``).
+    rows when the solver raises, hold ``u(t−1)`` (``StepInfo.fallback``, ``info.extra["fallback_rows"]``;
+    the reason in ``info.extra["error"]``); ``fallbacks`` counts such rows over the run, and the
+    controller carries on planning at the next step.
 
     Parameters
     ----------
@@ -318,12 +431,22 @@ class NMPCController:
         ``u(−1)``, (6,) or (B, 6), assumed at the first step (the harness reports zeros before its
         first step, which would rate-limit a hovering platform into a fall); e.g. the
         inverse-dynamics forces at the initial state.
+    reference_smoothing
+        ``α ∈ [0, 1)``: the cost tracks the *reference trajectory* of predictive control (Richalet's
+        PFC, Clarke's GPC) ``r(t+k) = w(t+k) − α^k (w(t) − y(t))``, which leaves the path ``w`` where
+        it is and lets the current error decay geometrically over the horizon instead of asking for
+        it to vanish at once. ``α = 0`` (the default, the paper) tracks ``w`` itself. The closed-loop
+        error is always measured against ``w``.
     """
 
-    def __init__(self, problem: NMPCProblem, *, initial_force: Tensor | None = None) -> None:
+    def __init__(self, problem: NMPCProblem, *, initial_force: Tensor | None = None,
+                 reference_smoothing: float = 0.0) -> None:
+        if not 0.0 <= reference_smoothing < 1.0:
+            raise ConfigError(f"reference_smoothing must lie in [0, 1), got {reference_smoothing}")
         self.problem = problem
         self.horizon = problem.hp
         self.initial_force = initial_force
+        self.reference_smoothing = float(reference_smoothing)
         self.reset()
 
     def reset(self, batch: int = 1) -> None:
@@ -331,6 +454,7 @@ class NMPCController:
         self._plan: Tensor | None = None  # (B, H_u, 6) last plan (or the hold)
         self._last: Tensor | None = None  # (B, 6) forces returned last
         self.output_violations = 0  # predicted output-bound violations, summed over steps
+        self.fallbacks = 0  # batch rows that held u(t−1) instead of the solution, summed over steps
 
     def _previous_force(self, measurement: Measurement) -> Tensor:
         p = self.problem
@@ -342,6 +466,17 @@ class NMPCController:
                 u = torch.where(torch.isfinite(u), u, self._last)
         return p.clip_previous(u.reshape(-1, 6))
 
+    def _targets(self, measurement: Measurement, reference: ReferenceWindow) -> Tensor:
+        """``R(t+1) … R(t+H_p)`` (B, H_p, 6): the path, or its reference trajectory (``reference_smoothing``)."""
+        p = self.problem
+        w = reference.pose[:, : p.hp + 1].to(p.dtype)  # (B, H_p + 1, 6), row 0 at t
+        if self.reference_smoothing == 0.0:
+            return w[:, 1:]
+        error = w[:, 0] - measurement.pose.detach().to(p.dtype).reshape(-1, 6)  # w(t) − y(t), (B, 6)
+        error = torch.where(torch.isfinite(error), error, torch.zeros((), dtype=p.dtype))
+        decay = self.reference_smoothing ** torch.arange(1, p.hp + 1, dtype=p.dtype)  # α^k, (H_p,)
+        return w[:, 1:] - decay[:, None] * error[:, None, :]
+
     def step(self, measurement: Measurement, reference: ReferenceWindow) -> tuple[Tensor, StepInfo]:
         start = time.perf_counter()
         p = self.problem
@@ -351,7 +486,7 @@ class NMPCController:
         ok = torch.zeros(batch, dtype=torch.bool)
         try:
             p.predictor.observe(measurement, u_prev)
-            R = reference.pose[:, 1 : p.hp + 1].to(p.dtype)  # (B, H_p, 6) targets R(t+1) … R(t+H_p)
+            R = self._targets(measurement, reference)  # (B, H_p, 6) targets R(t+1) … R(t+H_p)
             warm = None if self._plan is None else torch.cat([self._plan[:, 1:], self._plan[:, -1:]], dim=1)
             result = p.solve(R, u_prev, warm)
             finite = lambda x: torch.isfinite(x).flatten(1).all(1)  # noqa: E731
@@ -370,6 +505,7 @@ class NMPCController:
         self._plan, self._last = plan, forces
         if result is not None:
             self.output_violations += result.output_violations
+        self.fallbacks += int((~ok).sum())
         info = StepInfo(
             solve_time=time.perf_counter() - start,
             iterations=0 if result is None else result.iterations,

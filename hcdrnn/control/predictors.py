@@ -27,6 +27,7 @@ Every predictor assumes batch rows are independent (row ``b`` of ``Ŷ`` depends 
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
@@ -138,15 +139,20 @@ class ArrayPredictor(_HistoryPredictor):
     :meth:`reset` the state is ``array.initial_state((B,))``. A batch row whose state turns non-finite
     (e.g. after an absurd measurement) is reset to the initial state.
 
-    The array is used as is (dtype and weights untouched); gradients flow to ``U`` only in effect.
+    **Precision.** The array is evaluated in ``dtype`` (default float64) on a copy when its own dtype
+    differs; the caller's array is never changed. In float32 a pose near 2.5 m resolves only 0.24 µm,
+    which the NMPC's scaled cost (errors weighed in 0.1 mm) sees as noise of up to a few per cent of
+    the tracking term, enough to defeat the Gauss–Newton convergence tests. Pass ``dtype=None`` to
+    keep the array's own dtype. Gradients flow to ``U`` only in effect.
     """
 
-    def __init__(self, array: Any) -> None:
+    def __init__(self, array: Any, dtype: torch.dtype | None = torch.float64) -> None:
         cfg = array.config
         if cfg.n_outputs != 6 or cfg.n_forces != 6:
             raise ConfigError(f"ArrayPredictor needs 6 outputs and 6 forces, got {cfg.n_outputs}, {cfg.n_forces}")
-        self.array = array
-        dtype = next(iter(array.parameters())).dtype
+        own = next(iter(array.parameters())).dtype
+        dtype = own if dtype is None else dtype
+        self.array = array if dtype == own else copy.deepcopy(array).to(dtype)
         super().__init__(cfg.hp, cfg.n_u, cfg.n_y, dtype)
 
     def reset(self, batch: int = 1) -> None:
