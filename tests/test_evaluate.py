@@ -30,7 +30,7 @@ def workspace(tmp_path_factory):
 def test_prediction_tables_and_figure_from_checkpoints(workspace):
     out = workspace / "results"
     args = ["--checkpoints", str(workspace / "ckpt"), "--data", str(workspace / "data.h5"), "--out", str(out),
-            "--no-progress"]
+            "--only", "table1", "table2", "table5", "fig5", "--no-progress"]
     assert evaluate.main(args) == 0
     for name in ("table1", "table2", "table5"):
         assert (out / f"{name}.md").exists() and (out / f"{name}.csv").exists()

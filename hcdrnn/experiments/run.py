@@ -13,10 +13,13 @@ from hcdrnn.data.dataset import load_dataset
 from hcdrnn.errors import ConfigError
 from hcdrnn.experiments import figures, paper, prediction, tracking
 from hcdrnn.experiments.output import save_figure, write_table, write_text
+from hcdrnn.parallel import run_tasks
 from hcdrnn.plant.params import default_params
 
 PREDICTION_STAGES = ("table1", "table2", "table5", "fig5")
-STAGES = PREDICTION_STAGES + tuple(tracking.EXPERIMENTS)
+CLOSED_LOOP = {**tracking.EXPERIMENTS, **tracking.ABLATIONS}  # stage name -> Experiment
+STAGES = PREDICTION_STAGES + tuple(CLOSED_LOOP)
+DEFAULT_STAGES = PREDICTION_STAGES + tuple(tracking.EXPERIMENTS)  # the ablations are opt-in
 # Control models: the arrays trained for H_p = 10 (checkpoints/<name>_hp10), see REPORT.md.
 CONTROL_SUFFIX = "_hp10"
 # Controllers drawn in the path and force figures (all are in the tables).
@@ -28,17 +31,20 @@ class EvalOptions:
     checkpoints: Path = Path("checkpoints")
     data: Path = Path("data/stewart.h5")
     out: Path = Path("results")
-    # stages (PREDICTION_STAGES and experiment names); empty: the prediction stages. The closed-loop
-    # experiments are opt-in for now: the NMPCs take 0.1–0.5 s per control step on one CPU core.
-    only: tuple[str, ...] = ()
+    only: tuple[str, ...] = ()  # stages (PREDICTION_STAGES and CLOSED_LOOP names); empty: DEFAULT_STAGES
     controllers: tuple[str, ...] = ()  # controller names; empty: all
     progress: bool = True
+    # where the closed-loop runs go (one task per controller, hcdrnn.parallel): worker processes
+    # (None: the CPU count; 1: this process), local or on Ray
+    max_concurrent: int | None = None
+    backend: str = "local"
+    ray_address: str | None = None
 
     def stages(self) -> tuple[str, ...]:
         unknown = sorted(set(self.only) - set(STAGES))
         if unknown:
             raise ConfigError(f"unknown --only name(s) {unknown}; choose from {list(STAGES)}")
-        return tuple(s for s in STAGES if s in (self.only or PREDICTION_STAGES))
+        return tuple(s for s in STAGES if s in (self.only or DEFAULT_STAGES))
 
 
 def run_evaluation(opts: EvalOptions) -> Path:
@@ -47,21 +53,27 @@ def run_evaluation(opts: EvalOptions) -> Path:
     dataset = load_dataset(opts.data)
     zoo, missing = prediction.load_zoo(opts.checkpoints)
     sections: list[str] = []
-    runs: list[tracking.Run] = []
-    factories = None
-    bar = tqdm(stages, desc="evaluate", unit="stage", disable=not opts.progress)
+    predictions = [s for s in stages if s in PREDICTION_STAGES]
+    bar = tqdm(predictions, desc="prediction", unit="stage", disable=not opts.progress or not predictions)
     for stage in bar:
         bar.set_postfix_str(stage)
-        if stage in PREDICTION_STAGES:
-            sections.append(_prediction_stage(stage, zoo, dataset, opts.out))
-            continue
-        if factories is None:
-            factories = _controllers(opts, dataset)
-        runs += _tracking_stage(tracking.EXPERIMENTS[stage], factories, opts.progress)
-    if runs:
+        sections.append(_prediction_stage(stage, zoo, dataset, opts.out))
+    experiments = [s for s in stages if s in CLOSED_LOOP]
+    if experiments:
+        runs, failures = _closed_loop_runs(opts, experiments, dataset)
         sections.append(_tracking_outputs(runs, opts.out))
-    report = _report(sections, missing, dataset)
+        if failures:
+            sections.append("## Runs that failed\n\n" + "\n".join(f"- {f}" for f in failures) + "\n")
+    report = _report(sections, missing, dataset) + _kept_monte_carlo(opts.out / "REPORT.md")
     return write_text(opts.out / "REPORT.md", report)
+
+
+def _kept_monte_carlo(report: Path) -> str:
+    """The Monte-Carlo section of an existing REPORT.md (``evaluate.py --monte-carlo``), kept on a rerun."""
+    begin, end = "<!-- monte-carlo -->", "<!-- /monte-carlo -->"
+    text = report.read_text() if report.exists() else ""
+    i, j = text.find(begin), text.find(end)
+    return "\n\n" + text[i : j + len(end)] + "\n" if 0 <= i < j else ""
 
 
 # ------------------------------------------------------------------------------ prediction
@@ -104,13 +116,38 @@ def _controllers(opts: EvalOptions, dataset) -> dict:
     return factories
 
 
-def _tracking_stage(exp: tracking.Experiment, factories: dict, progress: bool) -> list[tracking.Run]:
-    out = []
-    for name, make in tqdm(factories.items(), desc=exp.name, leave=False, disable=not progress):
+def _closed_loop_runs(opts: EvalOptions, experiments: list[str], dataset) -> tuple[list[tracking.Run], list[str]]:
+    """Every selected controller on every selected experiment: one task per controller (the costly
+    ones first, so that two workers finish together), through :func:`hcdrnn.parallel.run_tasks`."""
+    factories = _controllers(opts, dataset)
+    tasks = {}
+    for name in sorted(factories, key=lambda n: _expected_cost(n, factories[n]), reverse=True):
+        mine = [e for e in experiments if tracking.is_nmpc(factories[name]) or not CLOSED_LOOP[e].nmpc_only]
+        if mine:
+            tasks[name] = {"checkpoints": str(opts.checkpoints), "data": str(opts.data), "controller": name,
+                           "controllers": opts.controllers, "experiments": mine}
+    outcomes = run_tasks(run_controller, tasks, backend=opts.backend, max_concurrent=opts.max_concurrent,
+                         ray_address=opts.ray_address, retries=0, progress=opts.progress, desc="closed loop")
+    runs = [r for o in outcomes.values() if o.ok for r in o.value]
+    runs.sort(key=lambda r: (experiments.index(r.experiment), list(factories).index(r.controller)))
+    return runs, [f"{k}: {o.error}" for k, o in outcomes.items() if not o.ok]
+
+
+def _expected_cost(name: str, make) -> int:
+    """Rough cost rank of a controller's runs: the oracle's plant-model NMPC, then the learned ones."""
+    return 2 if "Oracle" in name else 1 if tracking.is_nmpc(make) else 0
+
+
+def run_controller(task: dict) -> list[tracking.Run]:
+    """One controller on its experiments (a task of :func:`_closed_loop_runs`; runs in a worker)."""
+    opts = EvalOptions(Path(task["checkpoints"]), Path(task["data"]), controllers=tuple(task["controllers"]))
+    make = _controllers(opts, load_dataset(opts.data))[task["controller"]]
+    runs = []
+    for name in task["experiments"]:
         torch.manual_seed(0)
-        result = tracking.run_experiment(exp, make, default_params())
-        out.append(tracking.Run(exp.name, name, result, tracking.metrics(result)))
-    return out
+        result = tracking.run_experiment(CLOSED_LOOP[name], make, default_params())
+        runs.append(tracking.Run(name, task["controller"], result, tracking.metrics(result)))
+    return runs
 
 
 def _tracking_outputs(runs: list[tracking.Run], out: Path) -> str:
@@ -134,8 +171,49 @@ def _tracking_outputs(runs: list[tracking.Run], out: Path) -> str:
     table6["paper IAE"] = [paper.TABLE6.get(_paper_name(c)) for c in table6.index]
     text.append(write_table(out, "table6", table6, "Table 6: IAE (eq. 25, mean |R − Y| over x, y, z, m)",
                             ["The paper does not say on which experiment its single IAE per controller was measured."]))
+    text.append(_differences(runs))
     text.append(_figures(by_exp, out))
     return "\n".join(text)
+
+
+def _setup() -> str:
+    """How the closed-loop runs were set up (from the code's own constants, so it cannot drift)."""
+    return "\n".join([
+        "How these runs were set up (judgement calls, all configurable; docs/results.md gives the evidence):",
+        "",
+        f"- Learned-model NMPCs plan over H_p = 10 on the arrays `checkpoints/<name>{CONTROL_SUFFIX}` (all six pose "
+        f"lags per network) and on the ARX and TS fuzzy models (H_p = {tracking.HISTORY_MODEL_HP}); the oracle over "
+        "H_p = 3 with the true dynamics.",
+        f"- Gauss–Newton NMPCs run {tracking.NMPC_ITERATIONS} iteration per sample from the shifted previous plan "
+        "(the real-time iteration); the paper solver is eq. (19) with K = 1, η = 0.01.",
+        f"- On the step path every NMPC tracks the reference trajectory r(t+k) = w(t+k) − α^k (w(t) − y(t)), "
+        f"α = {tracking.STEP_REFERENCE_SMOOTHING}; the errors are measured against the raw steps. "
+        "Ablation `step_raw` (α = 0, the paper's formulation): `python evaluate.py --only step_raw`.",
+        "- All six forces are driven; the paper's link-1-only variant is the ablation `sinusoid_link1`.",
+        "- Forces in [0, 16] N, |Δu| ≤ 2 N per sample, errors weighed in 0.1 mm (y_scale = 1e-4).",
+    ]) + "\n"
+
+
+def _differences(runs: list[tracking.Run]) -> str:
+    """Measured IAE on path (27) against the paper's single IAE per controller, with the ratios."""
+    sin = {r.controller: r.metrics["IAE xyz"] for r in runs if r.experiment == "sinusoid" and not r.result.failure}
+    lines = ["## Where the closed-loop results differ from the paper", "", _setup()]
+    compared = [(c, sin[c], paper.TABLE6[_paper_name(c)]) for c in sin if _paper_name(c)]
+    if compared:
+        lines += ["IAE on path (27) (m, mean over x, y, z) against the paper's one IAE per controller (its experiment "
+                  "is not stated):", ""]
+        lines += [f"- {c}: measured {m:.2e}, paper {p:.2e}: {m / p:.3g}× the paper's" for c, m, p in compared]
+    learned = sorted((m, c) for c, m in sin.items() if "NMPC" in c or "MPC" in c)
+    if learned:
+        lines += ["", "The predictive controllers on path (27), best first: "
+                  + ", ".join(f"{c} {m:.2e}" for m, c in learned) + "."]
+    oracle, hcdrnn = sin.get("Oracle NMPC (true plant)"), sin.get("HCDRNN-NMPC")
+    if oracle is not None and hcdrnn is not None:
+        lines += ["", f"The paper's HCDRNN-NMPC IAE (2.9e-8 m) is {hcdrnn / 2.9e-8:.3g}× below the HCDRNN-NMPC "
+                      f"measured here and {oracle / 2.9e-8:.3g}× below the NMPC that knows the true plant "
+                      "(the oracle), which no learned model can beat on the same plant and sampling: the paper's "
+                      "figure is not reproducible here (NOTES.md §7)."]
+    return "\n".join(lines) + "\n"
 
 
 def _paper_name(controller: str) -> str | None:
@@ -150,7 +228,7 @@ def _figures(by_exp: dict[str, dict], out: Path) -> str:
         if exp not in by_exp:
             continue
         subset = {k: v for k, v in by_exp[exp].items() if k in FIGURE_CONTROLLERS}
-        title = tracking.EXPERIMENTS[exp].title
+        title = CLOSED_LOOP[exp].title
         save_figure(figures.path_3d(subset, f"Tracking the {title}"), out / f"fig{n3d}_{exp}_path.png")
         save_figure(figures.force_link(subset, f"Force on link 1, {title}"), out / f"fig{nforce}_{exp}_force1.png")
         lines += [f"![Figure {n3d}](fig{n3d}_{exp}_path.png)", f"![Figure {nforce}](fig{nforce}_{exp}_force1.png)"]

@@ -1,15 +1,25 @@
 """Closed-loop experiments of the paper (§3.2–3.3): every controller on paths (27)–(29) and the
 disturbance test, on one harness with one plant and the same force bounds.
 
-Judgement calls (REPORT.md repeats them):
+Judgement calls (REPORT.md and docs/results.md repeat them):
 
 * The plant starts on the path's first pose and velocity for (27) and (28) (so a moving reference
   costs no start-up transient), and at home at rest for the step path (29), whose reference jumps at
   t = 0 (exact Heaviside steps, 10 s).
-* By default every NMPC drives all six forces; the paper's "link 1 only" variant is not run.
+* By default every NMPC drives all six forces; the paper's "link 1 only" variant is the opt-in
+  ablation ``sinusoid_link1`` (legs 2–6 held at their initial force).
 * The NMPCs start from ``u(−1)`` = the inverse-dynamics forces at the initial state, so the
   rate limit does not let a hovering platform fall at the first sample.
 * The NMPCs on the ARX and TS fuzzy models plan over ``HISTORY_MODEL_HP = 10`` samples.
+* Every NMPC with the Gauss–Newton solver runs ``NMPC_ITERATIONS = 1`` iteration per sample from the
+  shifted previous plan (the real-time iteration scheme); more iterations change the IAE on path (27)
+  by less than 0.1% (docs/results.md) and cost time.
+* On the step path every NMPC tracks the reference trajectory ``r(t+k) = w(t+k) − α^k (w(t) − y(t))``
+  with ``α = STEP_REFERENCE_SMOOTHING = 0.9`` (:class:`~hcdrnn.control.NMPCController`); with the raw
+  steps (``α = 0``, the paper, the opt-in ablation ``step_raw``) the learned-model NMPCs drive the
+  platform out of its workspace within a second. The error is always measured against the raw steps.
+* The oracle integrates the true dynamics with ``ORACLE_SUBSTEPS = 1`` RK4 step per sample (the plant
+  uses 2): the same model, at half the cost; its IAE on path (27) changes by 5e-5 relative.
 """
 
 from __future__ import annotations
@@ -38,6 +48,9 @@ from hcdrnn.plant.trajectories import HOME_POSE, POSE_NAMES, Trajectory, paper_s
 # ARX-based NMPC leaves the workspace on path (27) within ~1 s; with H_p = 10 it tracks (docs/results.md).
 # The arrays use the H_p they were trained for; the oracle keeps H_p = 3 (it tracks, and is costly).
 HISTORY_MODEL_HP = 10
+NMPC_ITERATIONS = 1  # Gauss–Newton iterations per sample: the real-time iteration [J]
+STEP_REFERENCE_SMOOTHING = 0.9  # α of the reference trajectory on the step path [J]
+ORACLE_SUBSTEPS = 1  # RK4 steps per sample inside the oracle's predictor [J]
 
 
 @dataclass(frozen=True)
@@ -47,6 +60,13 @@ class Experiment:
     path: Callable[[float], Trajectory]
     start_on_path: bool = True
     disturbances: tuple[Pulse, ...] = ()
+    reference_smoothing: float = 0.0  # α of the NMPCs' reference trajectory (0: track the path itself)
+    fixed_forces: tuple[int, ...] = ()  # legs whose force the NMPCs hold at u(−1)
+    nmpc_only: bool = False  # an NMPC ablation: the other controllers are not run
+
+
+def _step_path(dt: float) -> Trajectory:
+    return paper_step(dt)
 
 
 EXPERIMENTS = {
@@ -54,9 +74,20 @@ EXPERIMENTS = {
     for e in (
         Experiment("sinusoid", "sinusoidal path (27)", paper_sinusoid),
         Experiment("two_frequency", "two-frequency path (28)", paper_two_frequency),
-        Experiment("step", "two-level step path (29)", lambda dt: paper_step(dt), start_on_path=False),
+        Experiment("step", "two-level step path (29)", _step_path, start_on_path=False,
+                   reference_smoothing=STEP_REFERENCE_SMOOTHING),
         Experiment("disturbance", "path (27) with a 0.4 N pulse on link 2, 1.0–1.4 s", paper_sinusoid,
                    disturbances=(PAPER_DISTURBANCE,)),
+    )
+}
+# Opt-in ablations (evaluate.py --only NAME), NMPCs only.
+ABLATIONS = {
+    e.name: e
+    for e in (
+        Experiment("step_raw", "step path (29), NMPCs tracking the raw steps (α = 0, the paper)", _step_path,
+                   start_on_path=False, nmpc_only=True),
+        Experiment("sinusoid_link1", "path (27), NMPC on link 1 only, legs 2–6 held (the paper's variant)",
+                   paper_sinusoid, fixed_forces=(2, 3, 4, 5, 6), nmpc_only=True),
     )
 }
 
@@ -80,16 +111,22 @@ def initial_state(exp: Experiment, ref: Trajectory) -> tuple[torch.Tensor, torch
 
 def controller_factories(plant: StewartParams, models: dict[str, torch.nn.Module], dataset: Dataset | None,
                          dt: float = 0.01) -> dict[str, Callable[[torch.Tensor], Any]]:
-    """Name -> ``make(u_init)``: every controller of the comparison, built fresh per run.
+    """Name -> ``make(u_init, experiment=None)``: every controller of the comparison, built fresh per run.
 
     ``models`` maps zoo names (``hcdrnn``, ``drnn``, ``mlp``, ``gru``, ``hcdrnn_paper``) to trained
     predictor arrays; the linear ARX and TS fuzzy models are fitted here on the dataset's training
-    split; the oracle uses the true plant.
+    split; the oracle uses the true plant. The NMPCs take the experiment's reference smoothing and
+    fixed forces; ``make.nmpc`` tells the NMPCs from the rest.
     """
     def nmpc(predictor, solver="gauss_newton"):
-        def make(u0):
+        def make(u0, exp: Experiment | None = None):
+            exp = exp or Experiment("default", "", paper_sinusoid)
             model = predictor()
-            return NMPCController(NMPCProblem(model, hp=model.hp, solver=solver), initial_force=u0)
+            iterations = NMPC_ITERATIONS if solver == "gauss_newton" else None
+            problem = NMPCProblem(model, hp=model.hp, solver=solver, iterations=iterations,
+                                  fixed_forces=exp.fixed_forces)
+            return NMPCController(problem, initial_force=u0, reference_smoothing=exp.reference_smoothing)
+        make.nmpc = True
         return make
 
     out: dict[str, Callable] = {}
@@ -108,11 +145,16 @@ def controller_factories(plant: StewartParams, models: dict[str, torch.nn.Module
         out["Linear MPC (ARX)"] = nmpc(arx)
         out["Fuzzy NMPC (TS)"] = nmpc(lambda: HistoryModelPredictor(fuzzy().predict, hp=HISTORY_MODEL_HP,
                                                                     n_u=fuzzy().config.n_u, n_y=fuzzy().config.n_y))
-    out["Oracle NMPC (true plant)"] = nmpc(lambda: PlantPredictor(plant, dt))
-    out["PID"] = lambda u0: PIDController(plant, dt=dt)
-    out["Sliding mode"] = lambda u0: SlidingModeController(plant)
-    out["Computed torque (model-based)"] = lambda u0: ComputedTorqueController(plant)
+    out["Oracle NMPC (true plant)"] = nmpc(lambda: PlantPredictor(plant, dt, substeps=ORACLE_SUBSTEPS))
+    out["PID"] = lambda u0, exp=None: PIDController(plant, dt=dt)
+    out["Sliding mode"] = lambda u0, exp=None: SlidingModeController(plant)
+    out["Computed torque (model-based)"] = lambda u0, exp=None: ComputedTorqueController(plant)
     return out
+
+
+def is_nmpc(make: Callable) -> bool:
+    """Whether a factory of :func:`controller_factories` builds an NMPC."""
+    return getattr(make, "nmpc", False)
 
 
 def run_experiment(exp: Experiment, make, plant: StewartParams, dt: float = 0.01) -> ClosedLoopResult:
@@ -120,7 +162,8 @@ def run_experiment(exp: Experiment, make, plant: StewartParams, dt: float = 0.01
     q0, qd0 = initial_state(exp, ref)
     u0 = inverse_dynamics(q0, qd0, ref.pose_ddot[:1] if exp.start_on_path else torch.zeros_like(q0), plant)
     config = ClosedLoopConfig(dt=dt, disturbances=exp.disturbances)
-    return run_closed_loop(plant, make(u0), ref, config, initial_pose=q0, initial_rate=qd0, stop_on_failure=True)
+    return run_closed_loop(plant, make(u0, exp), ref, config, initial_pose=q0, initial_rate=qd0,
+                           stop_on_failure=True)
 
 
 def metrics(result: ClosedLoopResult) -> dict[str, Any]:
