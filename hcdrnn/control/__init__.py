@@ -3,7 +3,15 @@
 from hcdrnn.control.base import Controller, Measurement, ReferenceWindow, StepInfo
 from hcdrnn.control.baselines import ComputedTorqueController, PIDController, SlidingModeController, pid_gains
 from hcdrnn.control.fuzzy import TSFuzzyModel, fit_ts_fuzzy
-from hcdrnn.control.harness import PAPER_DISTURBANCE, ClosedLoopConfig, ClosedLoopResult, Pulse, iae, run_closed_loop
+from hcdrnn.control.harness import (
+    PAPER_DISTURBANCE,
+    ClosedLoopConfig,
+    ClosedLoopResult,
+    Pulse,
+    PulseBatch,
+    iae,
+    run_closed_loop,
+)
 from hcdrnn.control.nmpc import NMPCController, NMPCProblem, NMPCResult
 from hcdrnn.control.predictors import (
     ArrayPredictor,
@@ -31,6 +39,7 @@ __all__ = [
     "PlantPredictor",
     "Predictor",
     "Pulse",
+    "PulseBatch",
     "ReferenceWindow",
     "SlidingModeController",
     "StepInfo",

@@ -2,20 +2,26 @@
 
 The plant runs at ``dt`` (the paper's t_s = 0.01 s) with zero-order-hold forces and RK4 substeps.
 Options: measurement noise, disturbance pulses on any leg, and a plant whose parameters differ from
-the nominal ones the controller was built for (parameter mismatch).
+the nominal ones the controller was built for (parameter mismatch). Every option can also differ per
+batch row (a :class:`~hcdrnn.plant.PlantBatch`, a :class:`PulseBatch`, per-row noise), and with
+``mask_failures`` a row that leaves the workspace stops alone: many scenarios run as one batch
+(:mod:`hcdrnn.experiments.monte_carlo`).
 """
 
 from __future__ import annotations
 
+import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
 from hcdrnn.control.base import Controller, Measurement, ReferenceWindow, StepInfo
 from hcdrnn.errors import ConfigError, SimulationError
-from hcdrnn.plant.params import StewartParams
-from hcdrnn.plant.simulate import check_dt, check_state, rk4_step
+from hcdrnn.plant.params import PlantBatch, StewartParams
+from hcdrnn.plant.simulate import check_dt, check_state, failed_rows, rk4_step
 from hcdrnn.plant.trajectories import Trajectory
 
 
@@ -68,11 +74,62 @@ class ClosedLoopResult:
     violations: int  # force samples the controller returned outside the bounds (saturated here)
     infos: list[StepInfo] = field(default_factory=list)
     failure: str | None = None  # why the run stopped early (the plant left its workspace), if it did
+    # Per-row mode (``mask_failures=True``): why and when each row left the workspace (None: it did
+    # not); its samples from then on are NaN and ``valid`` is False there.
+    row_failures: list[str | None] = field(default_factory=list)
+    valid: torch.Tensor | None = None  # (B, N) bool: a real state of the row was recorded at that sample
+    row_violations: torch.Tensor | None = None  # (B,) force samples outside the bounds, per row
 
     @property
     def error(self) -> torch.Tensor:
         """Tracking error ``R − Y`` (B, N, 6)."""
         return self.pose_ref - self.pose
+
+    @property
+    def failed(self) -> torch.Tensor:
+        """(B,) bool: rows that left the workspace (per-row mode; otherwise all ``failure is not None``)."""
+        if self.row_failures:
+            return torch.tensor([r is not None for r in self.row_failures], dtype=torch.bool)
+        return torch.full((self.pose.shape[0],), self.failure is not None, dtype=torch.bool)
+
+
+class PulseBatch:
+    """Disturbance pulses per batch row: row ``b`` gets the pulses ``rows[b]`` (any number, may be empty).
+
+    Each pulse acts as in :class:`Pulse` (``amplitude`` N along its leg for ``start ≤ t < end``, held
+    over the sample interval); the tensors are padded with zero-amplitude pulses.
+    """
+
+    def __init__(self, rows: Sequence[Sequence[Pulse]]) -> None:
+        rows = [tuple(r) for r in rows]
+        if not rows:
+            raise ConfigError("PulseBatch needs at least one row")
+        for r in rows:
+            for p in r:
+                if not isinstance(p, Pulse):
+                    raise ConfigError(f"PulseBatch rows must hold Pulse objects, got {type(p).__name__}")
+        width = max(1, max(len(r) for r in rows))
+        pad = lambda r, f, z: [f(p) for p in r] + [z] * (width - len(r))  # noqa: E731
+        self.rows = rows
+        self.leg = torch.tensor([pad(r, lambda p: p.leg - 1, 0) for r in rows], dtype=torch.long)  # (B, P)
+        self.amplitude = torch.tensor([pad(r, lambda p: float(p.amplitude), 0.0) for r in rows], dtype=torch.float64)
+        self.start = torch.tensor([pad(r, lambda p: float(p.start), math.inf) for r in rows], dtype=torch.float64)
+        self.end = torch.tensor([pad(r, lambda p: float(p.end), math.inf) for r in rows], dtype=torch.float64)
+        self._first = float(self.start.min())
+        self._last = float(self.end[torch.isfinite(self.start)].max()) if bool(torch.isfinite(self.start).any()) else -math.inf
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def at(self, t: float, dtype: torch.dtype = torch.float64) -> torch.Tensor | None:
+        """External leg forces (B, 6) at time ``t``, or None when no pulse of any row is active."""
+        if not self._first <= t + 1e-12 < self._last:
+            return None
+        active = (self.start <= t + 1e-12) & (t + 1e-12 < self.end)
+        if not bool(active.any()):
+            return None
+        d = torch.zeros(len(self.rows), 6, dtype=dtype)
+        return d.scatter_add_(1, self.leg, torch.where(active, self.amplitude, 0.0).to(dtype))
 
 
 def _reference_window(ref: Trajectory, k: int, horizon: int, batch: int) -> ReferenceWindow:
@@ -86,8 +143,14 @@ def _reference_window(ref: Trajectory, k: int, horizon: int, batch: int) -> Refe
     return ReferenceWindow(take(ref.pose), take(ref.pose_dot), take(ref.pose_ddot))
 
 
+def _rows_of(name: str, x: Any) -> int:
+    if x is None:
+        return 1
+    return len(x) if isinstance(x, (PlantBatch, PulseBatch)) else int(x.shape[0])
+
+
 def run_closed_loop(
-    plant: StewartParams,
+    plant: StewartParams | PlantBatch,
     controller: Controller,
     reference: Trajectory,
     config: ClosedLoopConfig = ClosedLoopConfig(),
@@ -96,6 +159,9 @@ def run_closed_loop(
     initial_rate: torch.Tensor | None = None,
     batch: int = 1,
     stop_on_failure: bool = False,
+    mask_failures: bool = False,
+    row_disturbances: PulseBatch | Sequence[Sequence[Pulse]] | None = None,
+    noise: tuple[torch.Tensor | None, torch.Tensor | None] | None = None,
 ) -> ClosedLoopResult:
     """Run ``controller`` on ``plant`` along ``reference`` (N samples at ``config.dt``).
 
@@ -103,26 +169,65 @@ def run_closed_loop(
     (B, 6) are given. ``batch`` independent copies run together (e.g. different noise draws). When
     the plant leaves its workspace, :class:`~hcdrnn.errors.SimulationError` is raised, or with
     ``stop_on_failure`` the run ends there and the result keeps the samples so far and the reason.
+
+    Per-row scenarios (one batched simulation of many, e.g. a Monte-Carlo study):
+
+    * ``plant`` a :class:`~hcdrnn.plant.PlantBatch`: row ``b`` moves under its own platform mass and
+      inertia (the controller keeps whatever model it was built with).
+    * ``row_disturbances``: a :class:`PulseBatch` or one sequence of :class:`Pulse` per row, on top of
+      ``config.disturbances`` (which act on every row).
+    * ``noise``: ``(pose_noise, rate_noise)``, each (B, N, 6) or None, added to the measurements at
+      each sample (on top of the config's seeded Gaussian noise).
+    * ``mask_failures``: a row that leaves the workspace is marked failed (``result.row_failures``
+      gives when and why), frozen at its last valid state (no longer integrated; the controller still
+      sees that state, its forces are ignored) and recorded as NaN from then on (``result.valid``);
+      the other rows carry on. The run stops early only when every row has failed.
+
+    Row ``b`` of such a batch computes what a single run with ``plant.row(b)``, its pulses and its
+    noise computes (to rounding).
     """
     if abs(reference.dt - config.dt) > 1e-12:
         raise ConfigError(f"reference sampled at {reference.dt} s but the loop runs at dt = {config.dt} s")
+    if stop_on_failure and mask_failures:
+        raise ConfigError("choose stop_on_failure (stop the whole run) or mask_failures (per row), not both")
+    if row_disturbances is not None and not isinstance(row_disturbances, PulseBatch):
+        row_disturbances = PulseBatch(row_disturbances)
+    pose_noise, rate_noise = (None, None) if noise is None else noise
     ref_pose = reference.pose if reference.pose.ndim == 3 else reference.pose.unsqueeze(0)
-    batch = max(batch, ref_pose.shape[0])
+    per_row = {"plant": plant if isinstance(plant, PlantBatch) else None, "row_disturbances": row_disturbances,
+               "pose noise": pose_noise, "rate noise": rate_noise}
+    batch = max(batch, ref_pose.shape[0], *(_rows_of(k, v) for k, v in per_row.items()))
+    for name, value in per_row.items():
+        if value is not None and _rows_of(name, value) != batch:
+            raise ConfigError(f"{name} has {_rows_of(name, value)} rows but the batch has {batch}")
+    n = len(reference)
+    for name, value in (("pose noise", pose_noise), ("rate noise", rate_noise)):
+        if value is not None and tuple(value.shape) != (batch, n, 6):
+            raise ConfigError(f"{name} must have shape ({batch}, {n}, 6), got {tuple(value.shape)}")
     q = (ref_pose[:, 0] if initial_pose is None else initial_pose).expand(batch, 6).clone()
     ref_rate = reference.pose_dot if reference.pose_dot.ndim == 3 else reference.pose_dot.unsqueeze(0)
     qd = (ref_rate[:, 0] if initial_rate is None else initial_rate).expand(batch, 6).clone()
     lo = plant.force_min if plant.force_min is not None else -float("inf")
     hi = plant.force_max if plant.force_max is not None else float("inf")
     gen = torch.Generator().manual_seed(config.seed)
-    n = len(reference)
-    out = {k: torch.empty(batch, n, 6, dtype=q.dtype) for k in ("pose", "pose_dot", "forces", "requested")}
+    fill = torch.full if mask_failures else lambda shape, _, dtype: torch.empty(shape, dtype=dtype)
+    out = {k: fill((batch, n, 6), math.nan, dtype=q.dtype) for k in ("pose", "pose_dot", "forces", "requested")}
     last = torch.zeros(batch, 6, dtype=q.dtype)
     infos, violations, failure = [], 0, None
+    row_violations = torch.zeros(batch, dtype=torch.long)
+    active = torch.ones(batch, dtype=torch.bool)  # rows still integrated (mask_failures)
+    fail_step = torch.full((batch,), n, dtype=torch.long)
+    row_failures: list[str | None] = [None] * batch
     controller.reset(batch)
     for k in range(n):
         t = k * config.dt
         noisy = lambda x, s: x + s * torch.randn(x.shape, generator=gen, dtype=x.dtype) if s > 0 else x  # noqa: E731
-        meas = Measurement(t, noisy(q, config.noise_pose), noisy(qd, config.noise_rate), last)
+        mq, mqd = noisy(q, config.noise_pose), noisy(qd, config.noise_rate)
+        if pose_noise is not None:
+            mq = mq + pose_noise[:, k].to(q.dtype)
+        if rate_noise is not None:
+            mqd = mqd + rate_noise[:, k].to(q.dtype)
+        meas = Measurement(t, mq, mqd, last)
         start = time.perf_counter()
         result = controller.step(meas, _reference_window(reference, k, controller.horizon, batch))
         elapsed = time.perf_counter() - start
@@ -130,26 +235,59 @@ def run_closed_loop(
         info.solve_time = info.solve_time or elapsed
         forces = forces.detach().to(q.dtype).expand(batch, 6)
         outside = ~torch.isfinite(forces) | (forces < lo) | (forces > hi)
-        violations += int(outside.sum())
+        row_out = outside.sum(-1) * active
+        violations += int(row_out.sum())
+        row_violations += row_out
         applied = torch.nan_to_num(forces, nan=max(lo, 0.0)).clamp(lo, hi)
         out["pose"][:, k], out["pose_dot"][:, k] = q, qd
         out["requested"][:, k], out["forces"][:, k] = forces, applied
         infos.append(info)
+        all_active = bool(active.all())
+        if not all_active:
+            for key in out:
+                out[key][~active, k] = math.nan
         if k + 1 < n:
             dist = _disturbance(config.disturbances, t, batch, q.dtype)
-            q, qd = rk4_step(q, qd, applied, config.dt, plant, substeps=config.substeps, disturbance=dist)
-            try:
-                check_state(q, qd, plant, k + 1)
-            except SimulationError as exc:
-                if not stop_on_failure:
-                    raise
-                failure, n = f"t = {(k + 1) * config.dt:.2f} s: {exc}", k + 1
-                break
+            if row_disturbances is not None:
+                rows = row_disturbances.at(t, q.dtype)
+                dist = rows if dist is None else (dist if rows is None else dist + rows)
+            if all_active:
+                q_new, qd_new = rk4_step(q, qd, applied, config.dt, plant, substeps=config.substeps, disturbance=dist)
+            else:  # integrate the live rows only (a frozen row keeps its last valid state)
+                idx = active.nonzero()[:, 0]
+                sub = plant.select(idx) if isinstance(plant, PlantBatch) else plant
+                q_new, qd_new = q.clone(), qd.clone()
+                q_new[idx], qd_new[idx] = rk4_step(q[idx], qd[idx], applied[idx], config.dt, sub,
+                                                   substeps=config.substeps,
+                                                   disturbance=None if dist is None else dist[idx])
+            if mask_failures:
+                idx = active.nonzero()[:, 0]
+                bad = failed_rows(q_new[idx], qd_new[idx], plant)
+                for j, reason in bad.items():
+                    row = int(idx[j])
+                    row_failures[row] = f"t = {(k + 1) * config.dt:.2f} s: {reason} (at step {k + 1})"
+                    active[row] = False
+                    fail_step[row] = k + 1
+                    q_new[row], qd_new[row] = q[row], qd[row]  # frozen at its last valid state
+                q, qd = q_new, qd_new
+                if not bool(active.any()):
+                    break
+            else:
+                q, qd = q_new, qd_new
+                try:
+                    check_state(q, qd, plant, k + 1)
+                except SimulationError as exc:
+                    if not stop_on_failure:
+                        raise
+                    failure, n = f"t = {(k + 1) * config.dt:.2f} s: {exc}", k + 1
+                    break
         last = applied
     cut = lambda x: x[:, :n]  # noqa: E731
+    valid = torch.arange(n)[None, :] < fail_step[:, None]
     return ClosedLoopResult(reference.t[:n], *(cut(out[k]) for k in ("pose", "pose_dot")),
                             cut(ref_pose.expand(batch, -1, -1)), cut(out["forces"]), cut(out["requested"]),
-                            violations, infos, failure)
+                            violations, infos, failure, row_failures if mask_failures else [], valid,
+                            row_violations)
 
 
 def _disturbance(pulses: tuple[Pulse, ...], t: float, batch: int, dtype: torch.dtype) -> torch.Tensor | None:

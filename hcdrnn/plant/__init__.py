@@ -8,17 +8,19 @@ from hcdrnn.plant.kinematics import (
     leg_jacobian,
     rotation_matrix,
 )
-from hcdrnn.plant.params import JSON_KEYS, StewartParams, default_params
-from hcdrnn.plant.simulate import Trace, rk4_step, simulate
+from hcdrnn.plant.params import JSON_KEYS, PlantBatch, StewartParams, default_params
+from hcdrnn.plant.simulate import Trace, failed_rows, rk4_step, simulate
 
 __all__ = [
     "JSON_KEYS",
+    "PlantBatch",
     "StewartParams",
     "Trace",
     "check_workspace",
     "default_params",
     "energy",
     "euler_rate_matrix",
+    "failed_rows",
     "forward_dynamics",
     "inverse_dynamics",
     "inverse_kinematics",

@@ -22,13 +22,14 @@ from __future__ import annotations
 
 import torch
 
+from hcdrnn.errors import ConfigError
 from hcdrnn.plant.kinematics import (
     Vec,
     _add,
     _cross,
     _dot,
-    _geometry,
     _Geometry,
+    _geometry,
     _matvec,
     _rotation,
     _rows,
@@ -44,7 +45,23 @@ from hcdrnn.plant.kinematics import (
     euler_accel_from_angular,
     euler_rate_matrix,
 )
-from hcdrnn.plant.params import PlantTensors, StewartParams
+from hcdrnn.plant.params import PlantBatch, PlantTensors, StewartParams
+
+
+def _inertia_entries(pt: PlantTensors):
+    """The platform inertia as a 3×3 nested sequence for :func:`_matvec`: Python floats for one plant,
+    (1, B) tensors for a :class:`PlantBatch` (``inertia`` (B, 3, 3))."""
+    if pt.inertia.ndim == 2:
+        return pt.inertia.tolist()
+    return pt.inertia.permute(1, 2, 0).unsqueeze(2)  # [i][j] -> (1, B)
+
+
+def _check_rows(pt: PlantTensors, batch: int) -> None:
+    """A :class:`PlantBatch` must have one plant per (flattened) batch row."""
+    if type(pt.m) is not float and pt.m.shape[-1] != batch:
+        raise ConfigError(f"a PlantBatch of {pt.m.shape[-1]} plants needs poses of shape ({pt.m.shape[-1]}, 6), "
+                          f"got {batch} rows")
+
 
 def _wrench(geo: _Geometry, pt: PlantTensors, v: Vec, omega: Vec, acc: Vec, alpha: Vec) -> torch.Tensor:
     """Inertia-and-gravity wrench ``W`` (6, B) of all 13 bodies on the platform twist.
@@ -57,7 +74,7 @@ def _wrench(geo: _Geometry, pt: PlantTensors, v: Vec, omega: Vec, acc: Vec, alph
     r = _matvec(geo.R, pt.c.tolist())
     a_com = _add(acc, _cross(alpha, r), _cross(omega, _cross(omega, r)))
     force = tuple(pt.m * (a_com[k] - g[k]) for k in range(3))
-    inertia = pt.inertia.tolist()
+    inertia = _inertia_entries(pt)
     w_body, a_body = _matvec(_transpose(geo.R), omega), _matvec(_transpose(geo.R), alpha)
     n_body = _add(_matvec(inertia, a_body), _cross(w_body, _matvec(inertia, w_body)))
     moment = _add(_matvec(geo.R, n_body), _cross(r, force))
@@ -100,7 +117,7 @@ def inverse_dynamics(
     q: torch.Tensor,
     qd: torch.Tensor,
     qdd: torch.Tensor,
-    params: StewartParams,
+    params: StewartParams | PlantBatch,
     *,
     check: bool = True,
 ) -> torch.Tensor:
@@ -116,6 +133,7 @@ def inverse_dynamics(
     shape = torch.broadcast_shapes(q.shape, qd.shape, qdd.shape)[:-1]
     q, qd, qdd = (_rows(x.expand(*shape, 6)) for x in (q, qd, qdd))
     pt = params.tensors(q.dtype, q.device)
+    _check_rows(pt, q.shape[1])
     geo = _geometry(q, pt)
     jx = _twist_jacobian(geo)  # (B, 6, 6)
     if check:
@@ -174,7 +192,7 @@ def forward_dynamics(
     q: torch.Tensor,
     qd: torch.Tensor,
     forces: torch.Tensor,
-    params: StewartParams,
+    params: StewartParams | PlantBatch,
     disturbance: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Pose acceleration (..., 6) under leg forces ``forces`` (..., 6) plus optional ``disturbance``.
@@ -186,6 +204,7 @@ def forward_dynamics(
     q_flat = q.expand(*shape, 6).reshape(-1, 6)
     qr, qdr = _rows(q_flat), _rows(qd.expand(*shape, 6))
     pt = params.tensors(q.dtype, q.device)
+    _check_rows(pt, qr.shape[1])
     geo = _geometry(qr, pt)
     jx = _twist_jacobian(geo)
     # With p̈ = 0 and η̈ = 0 (so α = Ė η̇): M_x [p̈; α − Ė η̇] = J_xᵀ (F + d) − w0.
@@ -204,18 +223,19 @@ def mass_matrix(q: torch.Tensor, params: StewartParams) -> torch.Tensor:
     return t.transpose(-1, -2) @ task_mass_matrix(q, params) @ t
 
 
-def energy(q: torch.Tensor, qd: torch.Tensor, params: StewartParams) -> tuple[torch.Tensor, torch.Tensor]:
+def energy(q: torch.Tensor, qd: torch.Tensor, params: StewartParams | PlantBatch) -> tuple[torch.Tensor, torch.Tensor]:
     """Kinetic and potential energy (each (...,)) of all 13 bodies, from their velocities and heights."""
     shape = q.shape[:-1]
     q, qd = _rows(q), _rows(qd)
     pt = params.tensors(q.dtype, q.device)
+    _check_rows(pt, q.shape[1])
     geo = _geometry(q, pt)
     v, omega, _, _ = _platform_motion(q, qd)
     g = pt.g.tolist()
     r = _matvec(geo.R, pt.c.tolist())
     v_com = _add(v, _cross(omega, r))
     w_body = _matvec(_transpose(geo.R), omega)
-    kinetic = 0.5 * pt.m * _dot(v_com, v_com) + 0.5 * _dot(w_body, _matvec(pt.inertia.tolist(), w_body))
+    kinetic = 0.5 * pt.m * _dot(v_com, v_com) + 0.5 * _dot(w_body, _matvec(_inertia_entries(pt), w_body))
     potential = -pt.m * _dot(g, _add(_split(q, 0), r))
     # Legs: ṡ = ω_leg × s, cylinder COM at a + e1 s, piston COM at B − e2 s.
     s = geo.s

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, NamedTuple
 
@@ -37,13 +38,18 @@ JSON_KEYS = tuple(_VECTOR_SHAPES) + _SCALARS + _OPTIONAL
 
 
 class PlantTensors(NamedTuple):
-    """The parameters as tensors of one dtype and device, shaped for broadcasting in the dynamics."""
+    """The parameters as tensors of one dtype and device, shaped for broadcasting in the dynamics.
+
+    From a :class:`StewartParams`, ``m`` is a Python float and ``inertia`` (3, 3); from a
+    :class:`PlantBatch` of ``B`` plants, ``m`` is a (1, B) tensor (batch last, like the dynamics'
+    components) and ``inertia`` (B, 3, 3).
+    """
 
     a: torch.Tensor  # (6, 3) base joints, base frame
     b: torch.Tensor  # (6, 3) platform joints, platform frame
-    m: float  # platform mass (scalars stay Python floats: multiplying by a 0-d tensor is slower)
+    m: float | torch.Tensor  # platform mass (scalars stay Python floats: multiplying by a 0-d tensor is slower)
     c: torch.Tensor  # (3,) platform COM, platform frame
-    inertia: torch.Tensor  # (3, 3) platform inertia about COM, platform frame
+    inertia: torch.Tensor  # (3, 3) platform inertia about COM, platform frame; (B, 3, 3) for a PlantBatch
     m1: float  # cylinder mass
     m2: float  # piston mass
     e1: float  # base joint -> cylinder COM
@@ -194,6 +200,103 @@ class StewartParams:
         d = self.to_dict()
         d.update(changes)
         return StewartParams.from_dict(d)
+
+
+class PlantBatch:
+    """``B`` plants that share ``nominal``'s geometry, legs and limits but have their own platform mass
+    and inertia: one batched simulation of many parameter draws (Monte-Carlo studies of mismatch).
+
+    Pass it wherever the dynamics take a :class:`StewartParams` (``forward_dynamics``, ``rk4_step``,
+    ``inverse_dynamics``, ``energy``, the closed-loop harness); row ``b`` of the poses, which must be
+    flat ``(B, 6)``, then moves under plant ``b`` (:meth:`row`). Kinematics and limits are ``nominal``'s.
+
+    Parameters
+    ----------
+    nominal
+        The shared parameters (its own platform mass and inertia are not used).
+    platform_mass
+        (B,) kg, positive and finite.
+    platform_inertia
+        (B, 3, 3) about the COM, platform frame, symmetric positive definite; default: ``nominal``'s
+        for every row.
+    """
+
+    def __init__(self, nominal: StewartParams, platform_mass: Sequence[float] | torch.Tensor,
+                 platform_inertia: Sequence | torch.Tensor | None = None) -> None:
+        if not isinstance(nominal, StewartParams):
+            raise ConfigError(f"PlantBatch needs StewartParams as nominal, got {type(nominal).__name__}")
+        mass = torch.as_tensor(platform_mass, dtype=torch.float64).detach().clone()
+        if mass.ndim != 1 or mass.numel() < 1:
+            raise ConfigError(f"platform_mass must have shape (B,), got {tuple(mass.shape)}")
+        if not bool(torch.isfinite(mass).all()) or bool((mass <= 0).any()):
+            raise ConfigError("platform_mass must be positive and finite in every row")
+        if platform_inertia is None:
+            inertia = torch.tensor(nominal.platform_inertia, dtype=torch.float64).expand(len(mass), 3, 3).clone()
+        else:
+            inertia = torch.as_tensor(platform_inertia, dtype=torch.float64).detach().clone()
+        if inertia.shape != (len(mass), 3, 3):
+            raise ConfigError(f"platform_inertia must have shape ({len(mass)}, 3, 3), got {tuple(inertia.shape)}")
+        if not bool(torch.isfinite(inertia).all()) or not torch.allclose(inertia, inertia.transpose(1, 2)) \
+                or bool((torch.linalg.eigvalsh(inertia).min(-1).values <= 0).any()):
+            raise ConfigError("platform_inertia must be finite, symmetric and positive definite in every row")
+        self.nominal = nominal
+        self.platform_mass = mass
+        self.platform_inertia = inertia
+        self._cache: dict = {}
+
+    @classmethod
+    def from_params(cls, plants: Sequence[StewartParams]) -> "PlantBatch":
+        """Stack plants that differ at most in ``platform_mass`` and ``platform_inertia``."""
+        plants = list(plants)
+        if not plants:
+            raise ConfigError("PlantBatch.from_params needs at least one plant")
+        shared = {k: v for k, v in plants[0].to_dict().items() if k not in ("platform_mass", "platform_inertia")}
+        for i, p in enumerate(plants[1:], 1):
+            other = {k: v for k, v in p.to_dict().items() if k not in ("platform_mass", "platform_inertia")}
+            if other != shared:
+                diff = sorted(k for k in shared if shared[k] != other[k])
+                raise ConfigError(f"plant {i} differs from plant 0 in {diff}; a PlantBatch varies only "
+                                  "platform_mass and platform_inertia")
+        return cls(plants[0], [p.platform_mass for p in plants], [p.platform_inertia for p in plants])
+
+    def __len__(self) -> int:
+        return len(self.platform_mass)
+
+    def __repr__(self) -> str:
+        m = self.platform_mass
+        return f"PlantBatch(B={len(self)}, platform_mass in [{float(m.min()):.4g}, {float(m.max()):.4g}] kg)"
+
+    # shared limits, read by the checks and the harness
+    leg_length_min = property(lambda self: self.nominal.leg_length_min)
+    leg_length_max = property(lambda self: self.nominal.leg_length_max)
+    force_min = property(lambda self: self.nominal.force_min)
+    force_max = property(lambda self: self.nominal.force_max)
+
+    def row(self, i: int) -> StewartParams:
+        """Plant ``i`` as a :class:`StewartParams`."""
+        return self.nominal.replace(platform_mass=float(self.platform_mass[i]),
+                                    platform_inertia=self.platform_inertia[i].tolist())
+
+    def select(self, index: torch.Tensor | Sequence[int]) -> "PlantBatch":
+        """The rows ``index`` (a long index or a bool mask) as a new batch."""
+        index = torch.as_tensor(index)
+        out = PlantBatch.__new__(PlantBatch)
+        out.nominal, out._cache = self.nominal, {}
+        out.platform_mass, out.platform_inertia = self.platform_mass[index], self.platform_inertia[index]
+        if out.platform_mass.ndim != 1 or len(out.platform_mass) == 0:
+            raise ConfigError("PlantBatch.select needs a 1-d index selecting at least one row")
+        return out
+
+    def tensors(self, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> PlantTensors:
+        """The nominal tensors with ``m`` (1, B) and ``inertia`` (B, 3, 3) per row (cached)."""
+        key = (dtype, str(device))
+        if key not in self._cache:
+            base = self.nominal.tensors(dtype, device)
+            self._cache[key] = base._replace(
+                m=self.platform_mass.to(dtype=dtype, device=device).reshape(1, -1),
+                inertia=self.platform_inertia.to(dtype=dtype, device=device),
+            )
+        return self._cache[key]
 
 
 def _check_pair(lo: float | None, hi: float | None, name: str) -> None:

@@ -9,7 +9,7 @@ import torch
 from hcdrnn.errors import ConfigError, SimulationError
 from hcdrnn.plant.dynamics import forward_dynamics
 from hcdrnn.plant.kinematics import check_legs, inverse_kinematics
-from hcdrnn.plant.params import StewartParams
+from hcdrnn.plant.params import PlantBatch, StewartParams
 
 
 def rk4_step(
@@ -17,7 +17,7 @@ def rk4_step(
     qd: torch.Tensor,
     forces: torch.Tensor,
     dt: float,
-    params: StewartParams,
+    params: StewartParams | PlantBatch,
     *,
     substeps: int = 1,
     disturbance: torch.Tensor | None = None,
@@ -64,6 +64,33 @@ def check_state(q: torch.Tensor, qd: torch.Tensor, params: StewartParams, step: 
         check_legs(inverse_kinematics(q, params)[0], params)
     except Exception as exc:  # re-raise as a simulation error, keeping the message
         raise SimulationError(f"at step {step}: {exc}") from exc
+
+
+def failed_rows(q: torch.Tensor, qd: torch.Tensor, params: StewartParams | PlantBatch) -> dict[int, str]:
+    """Rows of the states ``q``, ``qd`` (B, 6) that :func:`check_state` would reject, with the reason.
+
+    ``{row: reason}``, empty when every row is finite with its legs inside their length limits (the
+    per-row form of :func:`check_state`, for runs that carry on with the other rows).
+    """
+    finite = torch.isfinite(q).all(-1) & torch.isfinite(qd).all(-1)
+    length = inverse_kinematics(torch.where(finite[:, None], q, torch.zeros((), dtype=q.dtype)), params)[0]
+    lo, hi = params.leg_length_min, params.leg_length_max
+    legs_bad = ~torch.isfinite(length)
+    if lo is not None:
+        legs_bad |= length < lo
+    if hi is not None:
+        legs_bad |= length > hi
+    bad = ~finite | legs_bad.any(-1)
+    if not bool(bad.any()):
+        return {}
+    out = {}
+    for row in bad.nonzero()[:, 0].tolist():
+        if not bool(finite[row]):
+            out[row] = "simulation diverged (non-finite state)"
+            continue
+        leg = int(legs_bad[row].nonzero()[0])
+        out[row] = f"leg {leg + 1} has length {float(length[row, leg]):.4g} m, outside its limits [{lo}, {hi}] m"
+    return out
 
 
 def simulate(
