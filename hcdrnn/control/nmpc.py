@@ -432,7 +432,7 @@ class NMPCController:
         first step, which would rate-limit a hovering platform into a fall); e.g. the
         inverse-dynamics forces at the initial state.
     reference_smoothing
-        ``α ∈ [0, 1)``: the cost tracks the *reference trajectory* of predictive control (Richalet's
+        ``α ∈ [0, 1)``, one number or one per batch row: the cost tracks the *reference trajectory* of predictive control (Richalet's
         PFC, Clarke's GPC) ``r(t+k) = w(t+k) − α^k (w(t) − y(t))``, which leaves the path ``w`` where
         it is and lets the current error decay geometrically over the horizon instead of asking for
         it to vanish at once. ``α = 0`` (the default, the paper) tracks ``w`` itself. The closed-loop
@@ -440,13 +440,14 @@ class NMPCController:
     """
 
     def __init__(self, problem: NMPCProblem, *, initial_force: Tensor | None = None,
-                 reference_smoothing: float = 0.0) -> None:
-        if not 0.0 <= reference_smoothing < 1.0:
-            raise ConfigError(f"reference_smoothing must lie in [0, 1), got {reference_smoothing}")
+                 reference_smoothing: float | Sequence[float] | Tensor = 0.0) -> None:
+        alpha = torch.as_tensor(reference_smoothing, dtype=problem.dtype).reshape(-1)  # (1,) or (B,)
+        if alpha.numel() == 0 or not bool(((alpha >= 0) & (alpha < 1)).all()):
+            raise ConfigError(f"reference_smoothing must lie in [0, 1) (a number or one per row), got {reference_smoothing}")
         self.problem = problem
         self.horizon = problem.hp
         self.initial_force = initial_force
-        self.reference_smoothing = float(reference_smoothing)
+        self.reference_smoothing = alpha
         self.reset()
 
     def reset(self, batch: int = 1) -> None:
@@ -470,12 +471,13 @@ class NMPCController:
         """``R(t+1) … R(t+H_p)`` (B, H_p, 6): the path, or its reference trajectory (``reference_smoothing``)."""
         p = self.problem
         w = reference.pose[:, : p.hp + 1].to(p.dtype)  # (B, H_p + 1, 6), row 0 at t
-        if self.reference_smoothing == 0.0:
+        alpha = self.reference_smoothing
+        if not bool(alpha.any()):
             return w[:, 1:]
         error = w[:, 0] - measurement.pose.detach().to(p.dtype).reshape(-1, 6)  # w(t) − y(t), (B, 6)
         error = torch.where(torch.isfinite(error), error, torch.zeros((), dtype=p.dtype))
-        decay = self.reference_smoothing ** torch.arange(1, p.hp + 1, dtype=p.dtype)  # α^k, (H_p,)
-        return w[:, 1:] - decay[:, None] * error[:, None, :]
+        decay = alpha[:, None] ** torch.arange(1, p.hp + 1, dtype=p.dtype)  # α^k, (1 or B, H_p)
+        return w[:, 1:] - decay[..., None] * error[:, None, :]
 
     def step(self, measurement: Measurement, reference: ReferenceWindow) -> tuple[Tensor, StepInfo]:
         start = time.perf_counter()

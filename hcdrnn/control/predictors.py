@@ -135,7 +135,9 @@ class ArrayPredictor(_HistoryPredictor):
     controller; the rows beyond are the planned ``u(t) … u(t+H_p−2)``, which is what the deeper levels
     saw when that plan was chosen) — and keeps the returned ``state_after`` as the state at ``t``.
     Only then is ``y(t)`` appended to the pose history and ``u(t−1)`` to the force history. The
-    solver's many trial evaluations of ``predict`` never change the state. At the first step after
+    solver's many trial evaluations of ``predict`` never change the state (the last plain one is
+    remembered: when it was the plan applied, as it usually is, its state is reused instead of
+    re-running the array, bit for bit the same). At the first step after
     :meth:`reset` the state is ``array.initial_state((B,))``. A batch row whose state turns non-finite
     (e.g. after an absurd measurement) is reset to the initial state.
 
@@ -158,22 +160,33 @@ class ArrayPredictor(_HistoryPredictor):
     def reset(self, batch: int = 1) -> None:
         super().reset(batch)
         self.state: Any = None
+        self._last_eval: tuple[Tensor, Any] | None = None  # (forces, state after) of the last plain predict
 
     def observe(self, measurement: Measurement, last_force: Tensor) -> None:
         if self.pose_hist is None:
             self._push(measurement, last_force)
             self.state = self.array.initial_state((self.pose_hist.shape[0],))
             return
-        with torch.no_grad():
-            _, after = self.array.step(self.pose_hist, self.force_hist, self._applied_plan(last_force), self.state)
+        plan = self._applied_plan(last_force)
+        seen = self._last_eval
+        if seen is not None and seen[0].shape == plan.shape and torch.equal(seen[0], plan):
+            after = seen[1]  # the solver already evaluated this plan from this state: same numbers
+        else:
+            with torch.no_grad():
+                _, after = self.array.step(self.pose_hist, self.force_hist, plan, self.state)
         self.state = _repair_state(after, self.array.initial_state((self.pose_hist.shape[0],)))
+        self._last_eval = None
         self._push(measurement, last_force)
 
     def predict(self, forces: Tensor) -> Tensor:
         lead = forces.shape[:-3]  # extra leading axes (the NMPC's Jacobian replicas)
         grow = lambda x: x.expand(*lead, *x.shape)  # noqa: E731 - member states need explicit batch axes
         state = tree_map(grow, self.state) if lead else self.state
-        return self.array.step(grow(self.pose_hist), grow(self.force_hist), forces.to(self.dtype), state)[0]
+        forces = forces.to(self.dtype)
+        pose, after = self.array.step(grow(self.pose_hist), grow(self.force_hist), forces, state)
+        if not lead:  # kept: the plan applied is usually the last one evaluated, so observe can skip a pass
+            self._last_eval = (forces.detach().clone(), tree_map(lambda x: x.detach(), after))
+        return pose
 
 
 def _repair_state(state: Any, initial: Any) -> Any:

@@ -139,14 +139,18 @@ def _expected_cost(name: str, make) -> int:
 
 
 def run_controller(task: dict) -> list[tracking.Run]:
-    """One controller on its experiments (a task of :func:`_closed_loop_runs`; runs in a worker)."""
+    """One controller on its experiments (a task of :func:`_closed_loop_runs`; runs in a worker): the
+    experiments with the same fixed forces as one batched closed loop (:func:`tracking.run_experiments`)."""
     opts = EvalOptions(Path(task["checkpoints"]), Path(task["data"]), controllers=tuple(task["controllers"]))
     make = _controllers(opts, load_dataset(opts.data))[task["controller"]]
-    runs = []
+    groups: dict[tuple[int, ...], list[str]] = {}
     for name in task["experiments"]:
+        groups.setdefault(CLOSED_LOOP[name].fixed_forces, []).append(name)
+    runs = []
+    for names in groups.values():
         torch.manual_seed(0)
-        result = tracking.run_experiment(CLOSED_LOOP[name], make, default_params())
-        runs.append(tracking.Run(name, task["controller"], result, tracking.metrics(result)))
+        results = tracking.run_experiments([CLOSED_LOOP[n] for n in names], make, default_params())
+        runs += [tracking.Run(n, task["controller"], r, tracking.metrics(r)) for n, r in zip(names, results)]
     return runs
 
 

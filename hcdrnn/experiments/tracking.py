@@ -25,7 +25,7 @@ Judgement calls (REPORT.md and docs/results.md repeat them):
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -39,6 +39,7 @@ from hcdrnn.control.fuzzy import fit_ts_fuzzy
 from hcdrnn.control.nmpc import NMPCController, NMPCProblem
 from hcdrnn.control.predictors import ArrayPredictor, HistoryModelPredictor, PlantPredictor, fit_arx
 from hcdrnn.data.dataset import Dataset
+from hcdrnn.errors import ConfigError
 from hcdrnn.plant.dynamics import inverse_dynamics
 from hcdrnn.plant.params import StewartParams
 from hcdrnn.plant.trajectories import HOME_POSE, POSE_NAMES, Trajectory, paper_sinusoid, paper_step, paper_two_frequency
@@ -119,13 +120,16 @@ def controller_factories(plant: StewartParams, models: dict[str, torch.nn.Module
     fixed forces; ``make.nmpc`` tells the NMPCs from the rest.
     """
     def nmpc(predictor, solver="gauss_newton"):
-        def make(u0, exp: Experiment | None = None):
-            exp = exp or Experiment("default", "", paper_sinusoid)
+        def make(u0, exp: Experiment | Sequence[Experiment] | None = None):
+            rows = [exp] if isinstance(exp, Experiment) else list(exp or [Experiment("default", "", paper_sinusoid)])
+            fixed = {e.fixed_forces for e in rows}
+            if len(fixed) > 1:
+                raise ConfigError(f"one batch of experiments needs one set of fixed forces, got {sorted(fixed)}")
             model = predictor()
             iterations = NMPC_ITERATIONS if solver == "gauss_newton" else None
-            problem = NMPCProblem(model, hp=model.hp, solver=solver, iterations=iterations,
-                                  fixed_forces=exp.fixed_forces)
-            return NMPCController(problem, initial_force=u0, reference_smoothing=exp.reference_smoothing)
+            problem = NMPCProblem(model, hp=model.hp, solver=solver, iterations=iterations, fixed_forces=fixed.pop())
+            smoothing = [e.reference_smoothing for e in rows]  # one per batch row
+            return NMPCController(problem, initial_force=u0, reference_smoothing=smoothing)
         make.nmpc = True
         return make
 
@@ -157,13 +161,55 @@ def is_nmpc(make: Callable) -> bool:
     return getattr(make, "nmpc", False)
 
 
-def run_experiment(exp: Experiment, make, plant: StewartParams, dt: float = 0.01) -> ClosedLoopResult:
-    ref = exp.path(dt)
+def _start(exp: Experiment, ref: Trajectory, plant: StewartParams) -> tuple[torch.Tensor, ...]:
+    """Initial pose, rate and force ``u(−1)`` (each (1, 6)) of an experiment."""
     q0, qd0 = initial_state(exp, ref)
     u0 = inverse_dynamics(q0, qd0, ref.pose_ddot[:1] if exp.start_on_path else torch.zeros_like(q0), plant)
+    return q0, qd0, u0
+
+
+def run_experiment(exp: Experiment, make, plant: StewartParams, dt: float = 0.01) -> ClosedLoopResult:
+    """One controller on one experiment; the run stops where the plant leaves its workspace."""
+    ref = exp.path(dt)
+    q0, qd0, u0 = _start(exp, ref, plant)
     config = ClosedLoopConfig(dt=dt, disturbances=exp.disturbances)
     return run_closed_loop(plant, make(u0, exp), ref, config, initial_pose=q0, initial_rate=qd0,
                            stop_on_failure=True)
+
+
+def run_experiments(exps: Sequence[Experiment], make, plant: StewartParams, dt: float = 0.01) -> list[ClosedLoopResult]:
+    """Several experiments as *one* batched closed loop of one controller (a row each), cut apart.
+
+    Row ``b`` follows experiment ``b``'s path (held at its last pose after its end), starts from its
+    initial state and feels its own disturbances; a row that leaves the workspace stops alone
+    (``mask_failures``). Each result is cut to its experiment's length, or to the sample where it
+    left the workspace, as :func:`run_experiment` would stop it. The rows are independent, so each
+    equals the single run to rounding, and the batch costs about one run of the longest path: the
+    controllers' small tensor operations cost per call, not per row. ``infos`` (solve times) are
+    the batch's: one solve time covers the problems of every row.
+    """
+    refs = [e.path(dt) for e in exps]
+    n = max(len(r) for r in refs)
+
+    def padded(x: torch.Tensor, hold: bool) -> torch.Tensor:  # (N, 6) -> (n, 6): last pose held, rates 0
+        tail = x[-1:] if hold else torch.zeros_like(x[-1:])
+        return torch.cat([x, tail.expand(n - len(x), 6)])
+
+    batch = Trajectory(torch.arange(n, dtype=torch.float64) * dt, torch.stack([padded(r.pose, True) for r in refs]),
+                       torch.stack([padded(r.pose_dot, False) for r in refs]),
+                       torch.stack([padded(r.pose_ddot, False) for r in refs]), "batch")
+    q0, qd0, u0 = (torch.cat(x) for x in zip(*(_start(e, r, plant) for e, r in zip(exps, refs))))
+    result = run_closed_loop(plant, make(u0, exps), batch, ClosedLoopConfig(dt=dt), initial_pose=q0,
+                             initial_rate=qd0, mask_failures=True, row_disturbances=[e.disturbances for e in exps])
+    out = []
+    for b, ref in enumerate(refs):
+        m = min(len(ref), int(result.valid[b].sum()))  # samples up to the end or the failure
+        row = lambda x: x[b : b + 1, :m]  # noqa: E731
+        failure = result.row_failures[b] if m < len(ref) else None
+        out.append(ClosedLoopResult(result.t[:m], row(result.pose), row(result.pose_dot), row(result.pose_ref),
+                                    row(result.forces), row(result.requested), int(result.row_violations[b]),
+                                    result.infos[:m], failure))
+    return out
 
 
 def metrics(result: ClosedLoopResult) -> dict[str, Any]:
