@@ -125,3 +125,38 @@ def test_a_run_that_leaves_the_workspace_stops_with_its_reason():
     assert result.failure is not None and "leg" in result.failure
     n = len(result.t)
     assert 1 < n < len(ref) and result.pose.shape == (1, n, 6) and result.forces.shape == (1, n, 6)
+
+
+def test_controller_bank_rows_equal_separate_runs_and_failed_controllers_stop_being_called():
+    from hcdrnn.control import ComputedTorqueController, ControllerBank, PIDController
+
+    plant = default_params()
+    ref = paper_sinusoid(0.01)
+    ref = Trajectory(ref.t[:40], ref.pose[:40], ref.pose_dot[:40], ref.pose_ddot[:40], "short")
+    pose = ref.pose.unsqueeze(0).repeat(2, 1, 1)
+    two = Trajectory(ref.t, pose, ref.pose_dot.unsqueeze(0).repeat(2, 1, 1), ref.pose_ddot.unsqueeze(0).repeat(2, 1, 1))
+    alone = [run_closed_loop(plant, c, ref) for c in (PIDController(plant), ComputedTorqueController(plant))]
+    bank = ControllerBank({"pid": PIDController(plant), "ct": ComputedTorqueController(plant)}, rows=1)
+    both = run_closed_loop(plant, bank, two, mask_failures=True)
+    for row, single in enumerate(alone):
+        torch.testing.assert_close(both.pose[row], single.pose[0], rtol=0, atol=1e-12)
+    assert set(both.infos[0].extra["controllers"]) == {"pid", "ct"}
+
+    calls = []
+
+    class Falling:  # pushes its rows out of the workspace; must not be called once they are out
+        horizon = 0
+
+        def reset(self, batch=1):
+            pass
+
+        def step(self, measurement, reference):
+            calls.append(measurement.t)
+            return torch.full((measurement.pose.shape[0], 6), 16.0, dtype=torch.float64)
+
+    mixed = ControllerBank({"pid": PIDController(plant), "falls": Falling()}, rows=1)
+    result = run_closed_loop(plant, mixed, two, mask_failures=True)
+    assert result.row_failures[0] is None and result.row_failures[1] is not None
+    assert len(calls) < len(ref) and bool(result.valid[0].all())
+    with pytest.raises(ConfigError, match="ControllerBank"):
+        run_closed_loop(plant, mixed, ref, mask_failures=True)  # 1 row for a bank of 2

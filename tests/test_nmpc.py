@@ -290,7 +290,8 @@ POSE = st.one_of(SIX(st.floats(-0.05, 0.05)), SIX(POSE_ENTRY))  # plausible abou
 EXAMPLES = 100
 
 
-@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 2),
     scale=st.sampled_from([0.1, 1.0, 100.0]),

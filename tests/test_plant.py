@@ -6,6 +6,8 @@ import math
 
 import pytest
 import torch
+from hypothesis import event, given, settings
+from hypothesis import strategies as st
 
 from hcdrnn.errors import ConfigError, SimulationError, WorkspaceError
 from hcdrnn.plant import (
@@ -247,3 +249,29 @@ def test_paper_paths_are_feasible_on_the_default_plant_with_margin(plant, name):
     forces = inverse_dynamics(path.pose, path.pose_dot, path.pose_ddot, plant)
     assert forces.min() >= plant.force_min + 1.5, forces.min()
     assert forces.max() <= plant.force_max - 3.0, forces.max()
+
+
+# ------------------------------------------------------------------ property: ID/FD round trip
+_BOX = (0.35, 0.3, 0.2, 0.06, 0.06, 0.1)  # the generator's excitation box around home (m, rad)
+
+
+@settings(max_examples=200, deadline=None, derandomize=True, database=None)
+@given(st.lists(st.floats(-1.0, 1.0), min_size=18, max_size=18))
+def test_inverse_then_forward_dynamics_round_trip_over_random_feasible_poses(unit):
+    """FD(ID(q, q̇, q̈)) = q̈ and ID(FD(q, q̇, F)) = F for random poses in the workspace box, rates and
+    accelerations; poses whose legs leave their limits must raise WorkspaceError instead."""
+    plant = default_params()
+    u = torch.tensor(unit, dtype=torch.float64)
+    q = torch.tensor(HOME_POSE, dtype=torch.float64) + u[:6] * torch.tensor(_BOX, dtype=torch.float64)
+    qd, qdd = 0.5 * u[6:12], 2.0 * u[12:]
+    try:
+        check_workspace(q, plant)
+    except WorkspaceError:
+        with pytest.raises(WorkspaceError):
+            inverse_dynamics(q, qd, qdd, plant)
+        return
+    forces = inverse_dynamics(q, qd, qdd, plant, check=False)
+    torch.testing.assert_close(forward_dynamics(q, qd, forces, plant), qdd, rtol=0, atol=1e-9)
+    torch.testing.assert_close(inverse_dynamics(q, qd, forward_dynamics(q, qd, forces + 1.0, plant), plant, check=False),
+                               forces + 1.0, rtol=0, atol=1e-8)
+    event("feasible")

@@ -23,6 +23,7 @@ class Measurement:
     pose: torch.Tensor  # (B, 6) measured pose
     pose_dot: torch.Tensor  # (B, 6) measured pose rate
     last_forces: torch.Tensor  # (B, 6) forces applied over the previous interval (after saturation)
+    active: torch.Tensor | None = None  # (B,) bool: rows still simulated (None: all); a hint, may be ignored
 
 
 @dataclass

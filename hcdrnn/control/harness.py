@@ -143,6 +143,54 @@ def _reference_window(ref: Trajectory, k: int, horizon: int, batch: int) -> Refe
     return ReferenceWindow(take(ref.pose), take(ref.pose_dot), take(ref.pose_ddot))
 
 
+class ControllerBank:
+    """Several controllers on one batched plant: controller ``i`` drives rows ``i·rows … (i+1)·rows − 1``.
+
+    So that many controllers share one simulation (the plant costs per call, not per row, at small
+    batch): ``run_closed_loop(plant, ControllerBank({...}, rows), ...)`` with ``rows·len(controllers)``
+    rows. Each controller sees only its own rows (and the reference window its ``horizon`` asks
+    for); once every one of its rows has left the workspace (``Measurement.active``, with
+    ``mask_failures``) it is no longer called. Each step's :class:`StepInfo` holds every
+    controller's own info in ``extra["controllers"][name]`` (its solve time measured alone).
+    """
+
+    def __init__(self, controllers: dict[str, Controller], rows: int) -> None:
+        if not controllers or rows < 1:
+            raise ConfigError("ControllerBank needs at least one controller and rows >= 1")
+        self.controllers, self.rows = dict(controllers), rows
+        self.horizon = max(c.horizon for c in self.controllers.values())
+
+    def reset(self, batch: int = 1) -> None:
+        if batch != self.rows * len(self.controllers):
+            raise ConfigError(f"ControllerBank of {len(self.controllers)} × {self.rows} rows run on {batch} rows")
+        for c in self.controllers.values():
+            c.reset(self.rows)
+
+    def step(self, measurement: Measurement, reference: ReferenceWindow) -> tuple[torch.Tensor, StepInfo]:
+        forces, infos = [], {}
+        for i, (name, c) in enumerate(self.controllers.items()):
+            rows = slice(i * self.rows, (i + 1) * self.rows)
+            live = None if measurement.active is None else measurement.active[rows]
+            if live is not None and not bool(live.any()):  # all its rows failed: nothing to control
+                forces.append(measurement.last_forces[rows])
+                infos[name] = StepInfo()
+                continue
+            meas = Measurement(measurement.t, measurement.pose[rows], measurement.pose_dot[rows],
+                               measurement.last_forces[rows], live)
+            window = ReferenceWindow(*(x[rows, : c.horizon + 1] for x in
+                                       (reference.pose, reference.pose_dot, reference.pose_ddot)))
+            start = time.perf_counter()
+            out = c.step(meas, window)
+            elapsed = time.perf_counter() - start
+            f, info = out if isinstance(out, tuple) else (out, StepInfo())
+            info.solve_time = info.solve_time or elapsed
+            forces.append(f.reshape(self.rows, 6))
+            infos[name] = info
+        info = StepInfo(solve_time=sum(i.solve_time for i in infos.values()),
+                        fallback=any(i.fallback for i in infos.values()), extra={"controllers": infos})
+        return torch.cat(forces), info
+
+
 def _rows_of(name: str, x: Any) -> int:
     if x is None:
         return 1
@@ -227,7 +275,7 @@ def run_closed_loop(
             mq = mq + pose_noise[:, k].to(q.dtype)
         if rate_noise is not None:
             mqd = mqd + rate_noise[:, k].to(q.dtype)
-        meas = Measurement(t, mq, mqd, last)
+        meas = Measurement(t, mq, mqd, last, active.clone() if mask_failures else None)
         start = time.perf_counter()
         result = controller.step(meas, _reference_window(reference, k, controller.horizon, batch))
         elapsed = time.perf_counter() - start

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -117,40 +118,54 @@ def _controllers(opts: EvalOptions, dataset) -> dict:
 
 
 def _closed_loop_runs(opts: EvalOptions, experiments: list[str], dataset) -> tuple[list[tracking.Run], list[str]]:
-    """Every selected controller on every selected experiment: one task per controller (the costly
-    ones first, so that two workers finish together), through :func:`hcdrnn.parallel.run_tasks`."""
+    """Every selected controller on every selected experiment, through :func:`hcdrnn.parallel.run_tasks`:
+    the controllers split into one group per worker, balanced by their expected cost per step; each
+    group's controllers and experiments run as one batched closed loop (:func:`run_controllers`)."""
     factories = _controllers(opts, dataset)
-    tasks = {}
-    for name in sorted(factories, key=lambda n: _expected_cost(n, factories[n]), reverse=True):
-        mine = [e for e in experiments if tracking.is_nmpc(factories[name]) or not CLOSED_LOOP[e].nmpc_only]
-        if mine:
-            tasks[name] = {"checkpoints": str(opts.checkpoints), "data": str(opts.data), "controller": name,
-                           "controllers": opts.controllers, "experiments": mine}
-    outcomes = run_tasks(run_controller, tasks, backend=opts.backend, max_concurrent=opts.max_concurrent,
+    workers = opts.max_concurrent or os.cpu_count() or 1
+    groups: list[list[str]] = [[] for _ in range(min(workers, len(factories)))]
+    load = [0.0] * len(groups)
+    for name in sorted(factories, key=lambda n: -_expected_cost(n, factories[n])):  # longest first
+        g = load.index(min(load))
+        groups[g].append(name)
+        load[g] += _expected_cost(name, factories[name])
+    tasks = {" + ".join(g): {"checkpoints": str(opts.checkpoints), "data": str(opts.data), "run": g,
+                             "controllers": opts.controllers, "experiments": experiments} for g in groups if g}
+    outcomes = run_tasks(run_controllers, tasks, backend=opts.backend, max_concurrent=opts.max_concurrent,
                          ray_address=opts.ray_address, retries=0, progress=opts.progress, desc="closed loop")
     runs = [r for o in outcomes.values() if o.ok for r in o.value]
     runs.sort(key=lambda r: (experiments.index(r.experiment), list(factories).index(r.controller)))
     return runs, [f"{k}: {o.error}" for k, o in outcomes.items() if not o.ok]
 
 
-def _expected_cost(name: str, make) -> int:
-    """Rough cost rank of a controller's runs: the oracle's plant-model NMPC, then the learned ones."""
-    return 2 if "Oracle" in name else 1 if tracking.is_nmpc(make) else 0
+# Rough solve time per step (ms, a batch of 4 experiments, one core) for balancing the workers.
+_COSTS = {"Oracle": 195.0, "GRU": 60.0, "HCDRNN-NMPC": 46.0, "MLP": 46.0, "DRNN": 40.0, "Fuzzy": 35.0,
+          "paper solver": 5.0, "ARX": 12.0}
 
 
-def run_controller(task: dict) -> list[tracking.Run]:
-    """One controller on its experiments (a task of :func:`_closed_loop_runs`; runs in a worker): the
-    experiments with the same fixed forces as one batched closed loop (:func:`tracking.run_experiments`)."""
+def _expected_cost(name: str, make) -> float:
+    cost = [v for k, v in _COSTS.items() if k in name]
+    return min(cost) if cost else (40.0 if tracking.is_nmpc(make) else 4.0)
+
+
+def run_controllers(task: dict) -> list[tracking.Run]:
+    """A group of controllers on the experiments (a task of :func:`_closed_loop_runs`; runs in a worker):
+    all of them on every experiment with the same fixed forces as one batched loop
+    (:func:`tracking.run_experiments`); the NMPC ablations only for the NMPCs."""
     opts = EvalOptions(Path(task["checkpoints"]), Path(task["data"]), controllers=tuple(task["controllers"]))
-    make = _controllers(opts, load_dataset(opts.data))[task["controller"]]
-    groups: dict[tuple[int, ...], list[str]] = {}
+    factories = _controllers(opts, load_dataset(opts.data))
+    batches: dict[tuple, list[str]] = {}
     for name in task["experiments"]:
-        groups.setdefault(CLOSED_LOOP[name].fixed_forces, []).append(name)
+        exp = CLOSED_LOOP[name]
+        batches.setdefault((exp.fixed_forces, exp.nmpc_only), []).append(name)
     runs = []
-    for names in groups.values():
+    for (_, nmpc_only), names in batches.items():
+        makes = {c: factories[c] for c in task["run"] if tracking.is_nmpc(factories[c]) or not nmpc_only}
+        if not makes:
+            continue
         torch.manual_seed(0)
-        results = tracking.run_experiments([CLOSED_LOOP[n] for n in names], make, default_params())
-        runs += [tracking.Run(n, task["controller"], r, tracking.metrics(r)) for n, r in zip(names, results)]
+        results = tracking.run_experiments([CLOSED_LOOP[n] for n in names], makes, default_params())
+        runs += [tracking.Run(n, c, r, tracking.metrics(r)) for c, rs in results.items() for n, r in zip(names, rs)]
     return runs
 
 

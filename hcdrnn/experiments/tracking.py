@@ -18,8 +18,10 @@ Judgement calls (REPORT.md and docs/results.md repeat them):
   with ``α = STEP_REFERENCE_SMOOTHING = 0.9`` (:class:`~hcdrnn.control.NMPCController`); with the raw
   steps (``α = 0``, the paper, the opt-in ablation ``step_raw``) the learned-model NMPCs drive the
   platform out of its workspace within a second. The error is always measured against the raw steps.
-* The oracle integrates the true dynamics with ``ORACLE_SUBSTEPS = 1`` RK4 step per sample (the plant
-  uses 2): the same model, at half the cost; its IAE on path (27) changes by 5e-5 relative.
+* The plant is integrated with ``PLANT_SUBSTEPS = 1`` RK4 step per sample (zero-order-hold forces),
+  half the cost of the harness default of 2: over 0.3 s of path (27) in open loop it differs from 8
+  substeps by 1.6e-7 m (2 substeps: 1.0e-8 m), far below every tracking error measured. The oracle
+  integrates the same way, so it predicts the plant exactly (without noise and disturbances).
 """
 
 from __future__ import annotations
@@ -33,7 +35,14 @@ import numpy as np
 import pandas as pd
 import torch
 
-from hcdrnn.control import PAPER_DISTURBANCE, ClosedLoopConfig, ClosedLoopResult, Pulse, run_closed_loop
+from hcdrnn.control import (
+    PAPER_DISTURBANCE,
+    ClosedLoopConfig,
+    ClosedLoopResult,
+    ControllerBank,
+    Pulse,
+    run_closed_loop,
+)
 from hcdrnn.control.baselines import ComputedTorqueController, PIDController, SlidingModeController
 from hcdrnn.control.fuzzy import fit_ts_fuzzy
 from hcdrnn.control.nmpc import NMPCController, NMPCProblem
@@ -51,7 +60,8 @@ from hcdrnn.plant.trajectories import HOME_POSE, POSE_NAMES, Trajectory, paper_s
 HISTORY_MODEL_HP = 10
 NMPC_ITERATIONS = 1  # Gauss–Newton iterations per sample: the real-time iteration [J]
 STEP_REFERENCE_SMOOTHING = 0.9  # α of the reference trajectory on the step path [J]
-ORACLE_SUBSTEPS = 1  # RK4 steps per sample inside the oracle's predictor [J]
+PLANT_SUBSTEPS = 1  # RK4 steps per sample of the simulated plant [J]
+ORACLE_SUBSTEPS = PLANT_SUBSTEPS  # and inside the oracle's predictor: it predicts the plant exactly
 
 
 @dataclass(frozen=True)
@@ -172,43 +182,52 @@ def run_experiment(exp: Experiment, make, plant: StewartParams, dt: float = 0.01
     """One controller on one experiment; the run stops where the plant leaves its workspace."""
     ref = exp.path(dt)
     q0, qd0, u0 = _start(exp, ref, plant)
-    config = ClosedLoopConfig(dt=dt, disturbances=exp.disturbances)
+    config = ClosedLoopConfig(dt=dt, substeps=PLANT_SUBSTEPS, disturbances=exp.disturbances)
     return run_closed_loop(plant, make(u0, exp), ref, config, initial_pose=q0, initial_rate=qd0,
                            stop_on_failure=True)
 
 
-def run_experiments(exps: Sequence[Experiment], make, plant: StewartParams, dt: float = 0.01) -> list[ClosedLoopResult]:
-    """Several experiments as *one* batched closed loop of one controller (a row each), cut apart.
+def run_experiments(exps: Sequence[Experiment], makes: dict[str, Callable], plant: StewartParams,
+                    dt: float = 0.01) -> dict[str, list[ClosedLoopResult]]:
+    """Several controllers on several experiments as *one* batched closed loop, cut apart.
 
-    Row ``b`` follows experiment ``b``'s path (held at its last pose after its end), starts from its
-    initial state and feels its own disturbances; a row that leaves the workspace stops alone
-    (``mask_failures``). Each result is cut to its experiment's length, or to the sample where it
-    left the workspace, as :func:`run_experiment` would stop it. The rows are independent, so each
-    equals the single run to rounding, and the batch costs about one run of the longest path: the
-    controllers' small tensor operations cost per call, not per row. ``infos`` (solve times) are
-    the batch's: one solve time covers the problems of every row.
+    Row ``(c, b)`` is controller ``c`` on experiment ``b`` (a :class:`~hcdrnn.control.ControllerBank`):
+    it follows that path (held at its last pose after its end), starts from its initial state and
+    feels its own disturbances; a row that leaves the workspace stops alone (``mask_failures``).
+    Each result is cut to its experiment's length, or to the sample where it left the workspace, as
+    :func:`run_experiment` would stop it. Rows are independent, so each equals the single run to
+    rounding; the batch costs about one run of the longest path per controller plus *one* plant
+    simulation, since small tensor operations cost per call, not per row. A controller's solve
+    time per step covers its ``len(exps)`` rows at once.
     """
     refs = [e.path(dt) for e in exps]
-    n = max(len(r) for r in refs)
+    n, k = max(len(r) for r in refs), len(makes)
 
     def padded(x: torch.Tensor, hold: bool) -> torch.Tensor:  # (N, 6) -> (n, 6): last pose held, rates 0
         tail = x[-1:] if hold else torch.zeros_like(x[-1:])
         return torch.cat([x, tail.expand(n - len(x), 6)])
 
-    batch = Trajectory(torch.arange(n, dtype=torch.float64) * dt, torch.stack([padded(r.pose, True) for r in refs]),
-                       torch.stack([padded(r.pose_dot, False) for r in refs]),
-                       torch.stack([padded(r.pose_ddot, False) for r in refs]), "batch")
+    stack = lambda xs: torch.stack(xs).repeat(k, 1, 1)  # noqa: E731 - (k·B, n, 6), controller-major
+    batch = Trajectory(torch.arange(n, dtype=torch.float64) * dt, stack([padded(r.pose, True) for r in refs]),
+                       stack([padded(r.pose_dot, False) for r in refs]),
+                       stack([padded(r.pose_ddot, False) for r in refs]), "batch")
     q0, qd0, u0 = (torch.cat(x) for x in zip(*(_start(e, r, plant) for e, r in zip(exps, refs))))
-    result = run_closed_loop(plant, make(u0, exps), batch, ClosedLoopConfig(dt=dt), initial_pose=q0,
-                             initial_rate=qd0, mask_failures=True, row_disturbances=[e.disturbances for e in exps])
-    out = []
-    for b, ref in enumerate(refs):
-        m = min(len(ref), int(result.valid[b].sum()))  # samples up to the end or the failure
-        row = lambda x: x[b : b + 1, :m]  # noqa: E731
-        failure = result.row_failures[b] if m < len(ref) else None
-        out.append(ClosedLoopResult(result.t[:m], row(result.pose), row(result.pose_dot), row(result.pose_ref),
-                                    row(result.forces), row(result.requested), int(result.row_violations[b]),
-                                    result.infos[:m], failure))
+    bank = ControllerBank({name: make(u0, exps) for name, make in makes.items()}, rows=len(exps))
+    result = run_closed_loop(plant, bank, batch, ClosedLoopConfig(dt=dt, substeps=PLANT_SUBSTEPS),
+                             initial_pose=q0.repeat(k, 1), initial_rate=qd0.repeat(k, 1), mask_failures=True,
+                             row_disturbances=[e.disturbances for e in exps] * k)
+    out: dict[str, list[ClosedLoopResult]] = {}
+    for c, name in enumerate(makes):
+        infos = [i.extra["controllers"][name] for i in result.infos]
+        out[name] = []
+        for b, ref in enumerate(refs):
+            row = c * len(exps) + b
+            m = min(len(ref), int(result.valid[row].sum()))  # samples up to the end or the failure
+            cut = lambda x: x[row : row + 1, :m]  # noqa: E731
+            failure = result.row_failures[row] if m < len(ref) else None
+            out[name].append(ClosedLoopResult(result.t[:m], cut(result.pose), cut(result.pose_dot), cut(result.pose_ref),
+                                              cut(result.forces), cut(result.requested),
+                                              int(result.row_violations[row]), infos[:m], failure))
     return out
 
 
