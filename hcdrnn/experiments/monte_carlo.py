@@ -360,7 +360,7 @@ def run_chunk(payload: dict[str, Any]) -> dict[str, Any]:
     metric dicts], "seconds": wall time, "steps": control steps run}``.
     """
     from hcdrnn.control.harness import ClosedLoopConfig, Pulse, run_closed_loop
-    from hcdrnn.experiments.tracking import EXPERIMENTS, initial_state
+    from hcdrnn.experiments.tracking import EXPERIMENTS, PLANT_SUBSTEPS, initial_state
     from hcdrnn.plant.dynamics import inverse_dynamics
     from hcdrnn.plant.params import PlantBatch, default_params
 
@@ -389,7 +389,8 @@ def run_chunk(payload: dict[str, Any]) -> dict[str, Any]:
         noise_rate[b] = s.noise_rate * torch.randn(n, 6, generator=g, dtype=torch.float64)
     # the factories take the experiment (its NMPC reference smoothing and fixed forces) where they can
     ctrl = make(u0, exp) if len(inspect.signature(make).parameters) > 1 else make(u0)
-    result = run_closed_loop(plants, ctrl, ref, ClosedLoopConfig(dt=DT), initial_pose=q0.expand(batch, 6),
+    config = ClosedLoopConfig(dt=DT, substeps=PLANT_SUBSTEPS)  # as the main experiments
+    result = run_closed_loop(plants, ctrl, ref, config, initial_pose=q0.expand(batch, 6),
                              initial_rate=qd0.expand(batch, 6), batch=batch, mask_failures=True,
                              row_disturbances=pulses, noise=(noise_pose, noise_rate))
     err = result.error[..., :3].abs()  # (B, N, 3), NaN after a failure

@@ -35,8 +35,8 @@ class EvalOptions:
     only: tuple[str, ...] = ()  # stages (PREDICTION_STAGES and CLOSED_LOOP names); empty: DEFAULT_STAGES
     controllers: tuple[str, ...] = ()  # controller names; empty: all
     progress: bool = True
-    # where the closed-loop runs go (one task per controller, hcdrnn.parallel): worker processes
-    # (None: the CPU count; 1: this process), local or on Ray
+    # where the closed-loop runs go (hcdrnn.parallel; one task per group of controllers, as many
+    # groups as workers): worker processes (None: the CPU count; 1: this process), local or on Ray
     max_concurrent: int | None = None
     backend: str = "local"
     ray_address: str | None = None
