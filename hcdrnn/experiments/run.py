@@ -205,9 +205,9 @@ def _setup() -> str:
         "H_p = 3 with the true dynamics.",
         f"- Gauss–Newton NMPCs run {tracking.NMPC_ITERATIONS} iteration per sample from the shifted previous plan "
         "(the real-time iteration); the paper solver is eq. (19) with K = 1, η = 0.01.",
-        f"- On the step path every NMPC tracks the reference trajectory r(t+k) = w(t+k) − α^k (w(t) − y(t)), "
-        f"α = {tracking.STEP_REFERENCE_SMOOTHING}; the errors are measured against the raw steps. "
-        "Ablation `step_raw` (α = 0, the paper's formulation): `python evaluate.py --only step_raw`.",
+        "- Every NMPC tracks the paths as given, the raw steps of (29) included. Ablation `step_smoothed` "
+        "(`python evaluate.py --only step_smoothed`): the NMPCs track the reference trajectory "
+        f"r(t+k) = w(t+k) − α^k (w(t) − y(t)), α = {tracking.STEP_REFERENCE_SMOOTHING}, errors still against the raw steps.",
         "- All six forces are driven; the paper's link-1-only variant is the ablation `sinusoid_link1`.",
         "- Forces in [0, 16] N, |Δu| ≤ 2 N per sample, errors weighed in 0.1 mm (y_scale = 1e-4).",
     ]) + "\n"

@@ -14,10 +14,11 @@ Judgement calls (REPORT.md and docs/results.md repeat them):
 * Every NMPC with the Gauss–Newton solver runs ``NMPC_ITERATIONS = 1`` iteration per sample from the
   shifted previous plan (the real-time iteration scheme); more iterations change the IAE on path (27)
   by less than 0.1% (docs/results.md) and cost time.
-* On the step path every NMPC tracks the reference trajectory ``r(t+k) = w(t+k) − α^k (w(t) − y(t))``
-  with ``α = STEP_REFERENCE_SMOOTHING = 0.9`` (:class:`~hcdrnn.control.NMPCController`); with the raw
-  steps (``α = 0``, the paper, the opt-in ablation ``step_raw``) the learned-model NMPCs drive the
-  platform out of its workspace within a second. The error is always measured against the raw steps.
+* Every NMPC tracks the paths as given (the raw steps of (29) included), as the paper does. The
+  opt-in ablation ``step_smoothed`` has them track the reference trajectory
+  ``r(t+k) = w(t+k) − α^k (w(t) − y(t))``, ``α = STEP_REFERENCE_SMOOTHING = 0.9``
+  (:class:`~hcdrnn.control.NMPCController`), which the oracle's H_p = 3 needs on the step path; the
+  error is always measured against the raw steps.
 * The plant is integrated with ``PLANT_SUBSTEPS = 1`` RK4 step per sample (zero-order-hold forces),
   half the cost of the harness default of 2: over 0.3 s of path (27) in open loop it differs from 8
   substeps by 1.6e-7 m (2 substeps: 1.0e-8 m), far below every tracking error measured. The oracle
@@ -59,7 +60,7 @@ from hcdrnn.plant.trajectories import HOME_POSE, POSE_NAMES, Trajectory, paper_s
 # The arrays use the H_p they were trained for; the oracle keeps H_p = 3 (it tracks, and is costly).
 HISTORY_MODEL_HP = 10
 NMPC_ITERATIONS = 1  # Gauss–Newton iterations per sample: the real-time iteration [J]
-STEP_REFERENCE_SMOOTHING = 0.9  # α of the reference trajectory on the step path [J]
+STEP_REFERENCE_SMOOTHING = 0.9  # α of the reference trajectory in the step_smoothed ablation [J]
 PLANT_SUBSTEPS = 1  # RK4 steps per sample of the simulated plant [J]
 ORACLE_SUBSTEPS = PLANT_SUBSTEPS  # and inside the oracle's predictor: it predicts the plant exactly
 
@@ -85,8 +86,7 @@ EXPERIMENTS = {
     for e in (
         Experiment("sinusoid", "sinusoidal path (27)", paper_sinusoid),
         Experiment("two_frequency", "two-frequency path (28)", paper_two_frequency),
-        Experiment("step", "two-level step path (29)", _step_path, start_on_path=False,
-                   reference_smoothing=STEP_REFERENCE_SMOOTHING),
+        Experiment("step", "two-level step path (29)", _step_path, start_on_path=False),
         Experiment("disturbance", "path (27) with a 0.4 N pulse on link 2, 1.0–1.4 s", paper_sinusoid,
                    disturbances=(PAPER_DISTURBANCE,)),
     )
@@ -95,8 +95,8 @@ EXPERIMENTS = {
 ABLATIONS = {
     e.name: e
     for e in (
-        Experiment("step_raw", "step path (29), NMPCs tracking the raw steps (α = 0, the paper)", _step_path,
-                   start_on_path=False, nmpc_only=True),
+        Experiment("step_smoothed", f"step path (29), NMPCs tracking a reference trajectory (α = {STEP_REFERENCE_SMOOTHING})",
+                   _step_path, start_on_path=False, reference_smoothing=STEP_REFERENCE_SMOOTHING, nmpc_only=True),
         Experiment("sinusoid_link1", "path (27), NMPC on link 1 only, legs 2–6 held (the paper's variant)",
                    paper_sinusoid, fixed_forces=(2, 3, 4, 5, 6), nmpc_only=True),
     )
