@@ -101,6 +101,19 @@ def _check_args(tasks: Mapping[str, Any], backend: str, max_concurrent: int | No
         raise ConfigError(f"task keys must be strings, got {bad[:3]!r}")
 
 
+def _record(done: dict, key: str, result: tuple, attempts: int, retries: int) -> bool:
+    """Store the outcome of one attempt ``(ok, value or error, traceback, seconds)`` in ``done``;
+    False (nothing stored) when it failed and ``retries`` allow another attempt."""
+    ok, value, tb, secs = result
+    if ok:
+        done[key] = TaskOutcome(key, value=value, attempts=attempts, seconds=secs)
+    elif attempts <= retries:
+        return False
+    else:
+        done[key] = TaskOutcome(key, error=value, attempts=attempts, traceback=tb, seconds=secs)
+    return True
+
+
 def run_tasks(
     fn: Callable[[Any], Any],
     tasks: Mapping[str, Any],
@@ -202,13 +215,9 @@ def _run_pool(fn, tasks, workers, retries, bar) -> dict[str, TaskOutcome]:
                     ok, value, tb, secs = False, _describe(exc), None, 0.0
                 else:
                     ok, value, tb, secs = fut.result()
-                if ok:
-                    done[key] = TaskOutcome(key, value=value, attempts=attempts[key], seconds=secs)
-                elif attempts[key] <= retries:
-                    queue.append(key)
+                if not _record(done, key, (ok, value, tb, secs), attempts[key], retries):
+                    queue.append(key)  # failed, with a retry left
                     continue
-                else:
-                    done[key] = TaskOutcome(key, error=value, attempts=attempts[key], traceback=tb, seconds=secs)
                 _finish(bar, done[key])
             if broken:  # every future of a broken pool fails: collect them all, start a fresh pool
                 for fut, key in list(running.items()):
@@ -273,13 +282,9 @@ def _run_ray(fn, tasks, max_concurrent, ray_address, retries, bar) -> dict[str, 
                     ok, value, tb, secs = ray.get(ref)
                 except Exception as exc:  # noqa: BLE001 - worker crashed, object lost, unpicklable result
                     ok, value, tb, secs = False, _describe(exc).splitlines()[0], None, 0.0
-                if ok:
-                    done[key] = TaskOutcome(key, value=value, attempts=attempts[key], seconds=secs)
-                elif attempts[key] <= retries:
-                    queue.append(key)
+                if not _record(done, key, (ok, value, tb, secs), attempts[key], retries):
+                    queue.append(key)  # failed, with a retry left
                     continue
-                else:
-                    done[key] = TaskOutcome(key, error=value, attempts=attempts[key], traceback=tb, seconds=secs)
                 _finish(bar, done[key])
     except BaseException:
         for ref in running:
