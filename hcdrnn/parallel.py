@@ -161,11 +161,8 @@ def _run_sequential(fn, tasks, retries, bar) -> dict[str, TaskOutcome]:
     done: dict[str, TaskOutcome] = {}
     for key, payload in tasks.items():
         for attempt in range(1, retries + 2):
-            ok, value, tb, secs = _call(fn, payload)
-            if ok:
-                done[key] = TaskOutcome(key, value=value, attempts=attempt, seconds=secs)
+            if _record(done, key, _call(fn, payload), attempt, retries):
                 break
-            done[key] = TaskOutcome(key, error=value, attempts=attempt, traceback=tb, seconds=secs)
         _finish(bar, done[key])
     return done
 
@@ -238,10 +235,8 @@ def _run_pool(fn, tasks, workers, retries, bar) -> dict[str, TaskOutcome]:
                 ok, value, tb, secs = False, _describe(exc), None, 0.0
             finally:
                 iso.shutdown(wait=True, cancel_futures=True)
-            if ok:
-                done[key] = TaskOutcome(key, value=value, attempts=attempt, seconds=secs)
+            if _record(done, key, (ok, value, tb, secs), attempt, retries):
                 break
-            done[key] = TaskOutcome(key, error=value, attempts=attempt, traceback=tb, seconds=secs)
         _finish(bar, done[key])
     return done
 

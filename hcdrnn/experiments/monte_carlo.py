@@ -50,7 +50,6 @@ the tables of two backends compare equal.
 from __future__ import annotations
 
 import functools
-import inspect
 import math
 import os
 import statistics
@@ -227,21 +226,12 @@ def parse_study(data: Mapping[str, Any], source: str = "<study>") -> Study:
     if unknown:
         raise ConfigError(f"{source}: unknown key(s) {['ranges.' + k for k in unknown]}; valid: {list(_RANGE_SPECS)}")
     kw: dict[str, Any] = {}
-    if "scenarios" in st:
-        n = _number(f"{source}: study.scenarios", st["scenarios"], integer=True)
-        if n < 1:
-            raise ConfigError(f"{source}: study.scenarios must be ≥ 1, got {int(n)}")
-        kw["scenarios"] = int(n)
-    if "seed" in st:
-        seed = _number(f"{source}: study.seed", st["seed"], integer=True)
-        if seed < 0:
-            raise ConfigError(f"{source}: study.seed must be ≥ 0, got {int(seed)}")
-        kw["seed"] = int(seed)
-    if "chunk" in st:
-        chunk = _number(f"{source}: study.chunk", st["chunk"], integer=True)
-        if chunk < 0:
-            raise ConfigError(f"{source}: study.chunk must be ≥ 0 (0: no chunking), got {int(chunk)}")
-        kw["chunk"] = int(chunk)
+    for key, least, note in (("scenarios", 1, ""), ("seed", 0, ""), ("chunk", 0, " (0: no chunking)")):
+        if key in st:
+            value = _number(f"{source}: study.{key}", st[key], integer=True)
+            if value < least:
+                raise ConfigError(f"{source}: study.{key} must be ≥ {least}{note}, got {int(value)}")
+            kw[key] = int(value)
     if "path" in st:
         if st["path"] not in PATHS:
             raise ConfigError(f"{source}: study.path must be one of {list(PATHS)}, got {st['path']!r}")
@@ -387,8 +377,7 @@ def run_chunk(payload: dict[str, Any]) -> dict[str, Any]:
         g = torch.Generator().manual_seed(s.noise_seed)
         noise_pose[b] = s.noise_pose * torch.randn(n, 6, generator=g, dtype=torch.float64)
         noise_rate[b] = s.noise_rate * torch.randn(n, 6, generator=g, dtype=torch.float64)
-    # the factories take the experiment (its NMPC reference smoothing and fixed forces) where they can
-    ctrl = make(u0, exp) if len(inspect.signature(make).parameters) > 1 else make(u0)
+    ctrl = make(u0, exp)  # the experiment carries the NMPCs' reference smoothing and fixed forces
     config = ClosedLoopConfig(dt=DT, substeps=PLANT_SUBSTEPS)  # as the main experiments
     result = run_closed_loop(plants, ctrl, ref, config, initial_pose=q0.expand(batch, 6),
                              initial_rate=qd0.expand(batch, 6), batch=batch, mask_failures=True,
