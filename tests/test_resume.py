@@ -8,7 +8,6 @@ in this process through ``train.main`` (same code path, one thread, CPU).
 from __future__ import annotations
 
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -109,19 +108,57 @@ def assert_same_run(ref: Path, out: Path) -> None:
     assert [s for s, _ in tb_scalars(out / "tb")] == list(range(1, EPOCHS + 1))
 
 
-def test_sigkill_at_random_moment_then_resume_is_bit_identical(setup, tmp_path):
+# Hooks run in the child before training: each SIGKILLs the run at one point of epoch 2 that the test
+# names, so where the kill lands does not depend on the machine's speed. ``_kill_at`` wraps a module
+# function and kills on its ``nth`` matching call, before or after the call itself.
+KILL_AT = """
+import importlib, os, signal
+def _kill_at(module, name, nth, when="before", match=""):
+    mod = importlib.import_module(module)
+    orig, seen = getattr(mod, name), [0]
+    def hooked(*args, **kwargs):
+        hit = match in str(args[0]) if args else not match
+        seen[0] += hit
+        if hit and seen[0] == nth and when == "before":
+            os.kill(os.getpid(), signal.SIGKILL)
+        out = orig(*args, **kwargs)
+        if hit and seen[0] == nth and when == "after":
+            os.kill(os.getpid(), signal.SIGKILL)
+        return out
+    setattr(mod, name, hooked)
+"""
+
+KILL_POINTS = {
+    # the 3rd dead-zone time step of epoch 2 (epoch 1 counted by the epoch hook, then the steps)
+    "mid-training": KILL_AT + """
+import hcdrnn.train.loop as loop
+_epoch, _train_epoch = [0], loop.train_epoch
+def _counting(*args, **kwargs):
+    _epoch[0] += 1
+    if _epoch[0] == 2:
+        _kill_at("hcdrnn.optim.array", "dead_zone_array_step", 3)
+    return _train_epoch(*args, **kwargs)
+loop.train_epoch = _counting
+""",
+    "mid-evaluation": KILL_AT + '_kill_at("hcdrnn.train.loop", "evaluate", 4)',  # epoch 2's test MSE
+    "events-not-flushed": KILL_AT + '_kill_at("hcdrnn.train.loop", "_log_epoch", 2, "after")',
+    "before-last-pt": KILL_AT + '_kill_at("hcdrnn.train.loop", "save_checkpoint", 2, match="last.pt")',
+    "after-last-pt": KILL_AT + '_kill_at("hcdrnn.train.loop", "save_checkpoint", 2, "after", match="last.pt")',
+}
+
+
+@pytest.mark.parametrize("point", list(KILL_POINTS))
+def test_sigkill_during_epoch_then_resume_is_bit_identical(setup, tmp_path, point):
+    """SIGKILL at a named point of epoch 2, then resume at once: the checkpoints load, at most one
+    epoch of events is ahead of them, and the resumed run is the uninterrupted one bit for bit."""
     data, toml, ref = setup
     out = tmp_path / "killed"
-    proc = spawn(cli(data, toml, out))
-    wait_for(lambda: (out / "last.pt").exists(), proc)
-    time.sleep(random.Random(20240611).uniform(0.0, 1.0))  # seeded: some moment in epochs 2-3
-    assert proc.poll() is None, "the run finished before the kill; make it longer"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    proc = spawn(cli(data, toml, out), prelude=KILL_POINTS[point])
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == -signal.SIGKILL, err.decode()[-2000:]
     ckpts = all_checkpoints_load(out)
     done = ckpts["last.pt"]["epoch"]
-    assert 1 <= done < EPOCHS
+    assert done == (2 if point == "after-last-pt" else 1)
     # at most one epoch lost: events reach disk before the checkpoint that covers them, and an
     # epoch's events are written only after the previous epoch's checkpoint
     logged = max((s for s, _ in tb_scalars(out / "tb")), default=0)
@@ -130,16 +167,17 @@ def test_sigkill_at_random_moment_then_resume_is_bit_identical(setup, tmp_path):
     assert_same_run(ref, out)
 
 
-# Dies inside the write of the 2nd last.pt (epoch 2), after half the bytes reached the temp file;
-# by then epoch 2's best.pt (written first) may already have been replaced.
-DIE_IN_WRITE = """
+def die_in_write(match: str, nth: int) -> str:
+    """A hook that SIGKILLs the run half-way through writing the ``nth`` checkpoint whose temp file
+    name contains ``match``: half the bytes are in the temp file and on disk."""
+    return f"""
 import io, os, signal, torch
 _save, _seen = torch.save, [0]
 def _dying_save(obj, f, *args, **kwargs):
-    target = os.readlink(f"/proc/self/fd/{f.fileno()}") if hasattr(f, "fileno") else ""
-    if ".last.pt." in target:
+    target = os.readlink(f"/proc/self/fd/{{f.fileno()}}") if hasattr(f, "fileno") else ""
+    if {match!r} in target:
         _seen[0] += 1
-        if _seen[0] == 2:
+        if _seen[0] == {nth}:
             buf = io.BytesIO()
             _save(obj, buf, *args, **kwargs)
             f.write(buf.getvalue()[: len(buf.getvalue()) // 2])
@@ -151,29 +189,66 @@ torch.save = _dying_save
 """
 
 
+# Dies after the temp file of the first last.pt is complete and fsync-ed, just before the rename.
+DIE_BEFORE_RENAME = """
+import os, signal
+_replace = os.replace
+def _dying_replace(src, dst, *args, **kwargs):
+    if ".last.pt." in str(src):
+        os.kill(os.getpid(), signal.SIGKILL)
+    return _replace(src, dst, *args, **kwargs)
+os.replace = _dying_replace
+"""
+
+
+def run_killed(argv: list[str], prelude: str) -> None:
+    proc = spawn(argv, prelude=prelude)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == -signal.SIGKILL, err.decode()[-2000:]
+
+
 @pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to name the file being written")
 def test_kill_inside_checkpoint_writes_keeps_previous_checkpoint(setup, tmp_path):
-    """Two kills inside checkpoint writes, then a resume: (1) a hook SIGKILLs the run half-way
-    through writing its 2nd last.pt; (2) the resumed run is SIGKILLed the moment its first checkpoint
-    temp file shows up (a tight race, up to three tries until one kill lands inside a write).
-    Each time every checkpoint still loads; the final resume is the uninterrupted run."""
+    """Three kills inside checkpoint writes, each restarted at once, then a resume: (1) half-way
+    through the run's 2nd last.pt; (2) half-way through the first checkpoint the resumed run writes;
+    (3) after the next resume's last.pt temp file is complete, before its rename. Each time every
+    checkpoint still loads and is the previous one; the final resume is the uninterrupted run, its
+    TensorBoard scalars included (the four runs start within seconds of each other)."""
     data, toml, ref = setup
     out = tmp_path / "torn"
-    proc = spawn(cli(data, toml, out), prelude=DIE_IN_WRITE)
-    proc.communicate(timeout=120)
-    assert proc.returncode == -signal.SIGKILL
+    run_killed(cli(data, toml, out), die_in_write(".last.pt.", 2))
     assert list(out.glob(".last.pt.*.tmp")), "the hook should have left a half-written temp file"
     assert all_checkpoints_load(out)["last.pt"]["epoch"] == 1  # the previous checkpoint, intact
-    for _ in range(3):
-        events = set((out / "tb").glob("events.*"))
-        proc = spawn(resume_cli(data, out))
-        seen = set(out.glob(".*.tmp"))  # stale ones, which the child removes first
-        wait_for(lambda ev=events: bool(set((out / "tb").glob("events.*")) - ev), proc)  # the child is training
-        wait_for(lambda old=seen: bool(set(out.glob(".*.tmp")) - old), proc, poll=0.0)  # spin: a write has begun
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
-        all_checkpoints_load(out)
-        if set(out.glob(".*.tmp")) - seen or load_checkpoint(out / "last.pt")["epoch"] >= EPOCHS - 1:
-            break  # the kill hit a write (a torn temp file is left), or no epochs are left to try
+    run_killed(resume_cli(data, out), die_in_write(".pt.", 1))
+    assert list(out.glob(".*.pt.*.tmp")), "the hook should have left a half-written temp file"
+    assert all_checkpoints_load(out)["last.pt"]["epoch"] == 1
+    run_killed(resume_cli(data, out), DIE_BEFORE_RENAME)
+    assert list(out.glob(".last.pt.*.tmp")), "the complete temp file should be left unrenamed"
+    assert all_checkpoints_load(out)["last.pt"]["epoch"] == 1
     assert train.main(resume_cli(data, out)) == 0
     assert_same_run(ref, out)
+
+
+def test_resumed_event_file_is_read_after_a_killed_runs_file_of_the_same_second(tmp_path):
+    """A killed run's event file (steps 1-3) named as by another process in the same second, with a
+    pid that sorts after this one's: the resumed writer (purge from step 3) is still read after it,
+    so TensorBoard shows steps 1-2 of the killed run and 3-4 of the resumed one, each once."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from hcdrnn.train.events import newest_event_second, open_summary_writer
+
+    logdir = tmp_path / "tb"
+    killed = SummaryWriter(str(logdir))
+    for step in (1, 2, 3):
+        killed.add_scalar("train/mse", float(step), step)
+    killed.close()
+    (old,) = logdir.glob("events.*")
+    # one second ahead of the clock and pid 99999999: without the wait, a new file sorts before it
+    second = int(time.time()) + 1
+    old.rename(logdir / f"events.out.tfevents.{second:010d}.{os.uname().nodename}.99999999.0")
+    assert newest_event_second(logdir) == second
+    resumed = open_summary_writer(logdir, purge_step=3)
+    for step in (3, 4):
+        resumed.add_scalar("train/mse", 10.0 * step, step)
+    resumed.close()
+    assert tb_scalars(logdir) == [(1, 1.0), (2, 2.0), (3, 30.0), (4, 40.0)]

@@ -24,7 +24,8 @@
   above ``max_abs_weight``: the checkpoints on disk stay those of the last good epoch.
 * Resume is exact (docs/reliability.md): weights, optimizer and annealer state, RNG states, the
   epoch counter, the best score and the history come from the checkpoint; the data order is a pure
-  function of ``(seed, epoch)``; TensorBoard purges the steps after the checkpoint's epoch.
+  function of ``(seed, epoch)``; TensorBoard purges the steps after the checkpoint's epoch, from an
+  event file named to be read after every earlier one (:mod:`hcdrnn.train.events`).
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from hcdrnn.models import DRNN, HCDRNN, PredictorArray, Windows, build_model, ma
 from hcdrnn.optim import ChaosAnnealer, DeadZone, dead_zone_array_epoch, dead_zone_params
 from hcdrnn.train.checkpoint import FORMAT_VERSION, normalisation_of, remove_stale_temps, save_checkpoint
 from hcdrnn.train.config import TrainConfig
+from hcdrnn.train.events import open_summary_writer
 
 __all__ = [
     "Trainer",
@@ -455,11 +457,9 @@ def run_training(
         remove_stale_temps(out_dir)  # left by a crash inside save_checkpoint
     writer = None
     if logdir is not None:
-        from torch.utils.tensorboard import SummaryWriter
-
         # steps run from 1; the purge hides events a killed run logged after its last checkpoint
         # (and, for a fresh start, those of an earlier run in the same logdir)
-        writer = SummaryWriter(str(logdir), purge_step=start + 1)
+        writer = open_summary_writer(logdir, purge_step=start + 1)
     last: dict[str, Any] = history[-1] if history else {}
     bar = tqdm(range(start, cfg.epochs), desc=config["model_name"], unit="epoch", disable=not progress,
                initial=start, total=cfg.epochs)
