@@ -110,3 +110,25 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, args, message):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and message in err[0]
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_tracking_that_leaves_the_workspace_names_the_same_sample_as_a_check_per_sample(monkeypatch):
+    """The tracking loop checks the workspace once per block of samples; the error it raises names
+    the same sample, with the same message, as checking after every sample."""
+    from hcdrnn.data import generate
+    from hcdrnn.errors import SimulationError
+    from hcdrnn.plant.trajectories import paper_sinusoid
+
+    plant = default_params()
+    path = paper_sinusoid(dt=0.01)
+    ref = type(path)(path.t[:250], path.pose[None, :250], path.pose_dot[None, :250], path.pose_ddot[None, :250], "s")
+    noise = torch.zeros(1, 250, 6, dtype=torch.float64)
+    noise[:, 120:] = 16.0  # full force from sample 120: the platform flies off
+    messages = []
+    for every in (1, generate.CHECK_EVERY):
+        monkeypatch.setattr(generate, "CHECK_EVERY", every)
+        with pytest.raises(SimulationError, match="at step") as exc:
+            generate.track(ref, plant, SMALL, noise)
+        messages.append(str(exc.value))
+    assert messages[0] == messages[1]
+    assert int(messages[0].split("at step ")[1].split(":")[0]) > 120

@@ -24,6 +24,7 @@ from hcdrnn.plant import (
     simulate,
 )
 from hcdrnn.plant.kinematics import cross, leg_geometry, rotation_matrix
+from hcdrnn.plant.simulate import check_state, first_failed_step, rk4_step
 from hcdrnn.plant.trajectories import HOME_POSE, PAPER_TRAJECTORIES
 from hcdrnn.plant.reference import LagrangianPlant
 
@@ -275,3 +276,35 @@ def test_inverse_then_forward_dynamics_round_trip_over_random_feasible_poses(uni
     torch.testing.assert_close(inverse_dynamics(q, qd, forward_dynamics(q, qd, forces + 1.0, plant), plant, check=False),
                                forces + 1.0, rtol=0, atol=1e-8)
     event("feasible")
+
+
+def test_rk4_with_the_initial_acceleration_given_is_bit_identical(plant):
+    q = torch.tensor(HOME_POSE, dtype=DT)[None] + 0.01
+    qd, f = torch.full_like(q, 0.05), torch.full_like(q, 6.0)
+    accel = forward_dynamics(q, qd, f, plant)
+    for substeps in (1, 2):
+        plain = rk4_step(q, qd, f, 0.01, plant, substeps=substeps)
+        reused = rk4_step(q, qd, f, 0.01, plant, substeps=substeps, accel=accel)
+        assert all(torch.equal(a, b) for a, b in zip(plain, reused))
+
+
+def test_first_failed_step_is_the_first_step_check_state_rejects(plant):
+    q0 = torch.tensor(HOME_POSE, dtype=DT)[None]
+    pushes = torch.full((1, 60, 6), 16.0, dtype=DT)  # the platform flies off
+    trace = simulate(q0.expand(2, 6), torch.zeros(2, 6, dtype=DT), pushes.expand(2, 60, 6), 0.01, plant, check=False)
+    pose, rate = trace.pose.clone(), trace.pose_dot.clone()
+    pose[0] = q0  # row 0 stays home: only row 1 fails
+    rate[0] = 0.0
+    first = next(k for k in range(pose.shape[1]) if _rejects(pose[:, k], rate[:, k], plant))
+    assert first_failed_step(pose, rate, plant) == first > 3
+    assert first_failed_step(pose[:, :first], rate[:, :first], plant) is None
+    rate[0, 3] = float("nan")  # an earlier non-finite state in another row
+    assert first_failed_step(pose, rate, plant) == 3
+
+
+def _rejects(q, qd, plant) -> bool:
+    try:
+        check_state(q, qd, plant, 0)
+    except SimulationError:
+        return True
+    return False

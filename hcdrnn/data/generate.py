@@ -30,7 +30,7 @@ from hcdrnn.errors import ConfigError, WorkspaceError
 from hcdrnn.plant.dynamics import forward_dynamics, inverse_dynamics
 from hcdrnn.plant.kinematics import check_workspace, inverse_kinematics
 from hcdrnn.plant.params import StewartParams, default_params
-from hcdrnn.plant.simulate import check_dt, check_state, rk4_step
+from hcdrnn.plant.simulate import check_dt, check_state, first_failed_step, rk4_step
 from hcdrnn.plant.trajectories import (
     HOME_POSE,
     PAPER_TRAJECTORIES,
@@ -175,19 +175,41 @@ def track(
         noise = torch.zeros_like(ff)
     q, qd = ref.pose[:, 0], ref.pose_dot[:, 0]  # start on the path, at its velocity
     out = {k: torch.empty_like(ff) for k in ("pose", "pose_dot", "pose_ddot", "forces")}
-    for k in range(ff.shape[1]):
-        accel = ref.pose_ddot[:, k] + kp * (ref.pose[:, k] - q) + kd * (ref.pose_dot[:, k] - qd)
-        force = (inverse_dynamics(q, qd, accel, params, check=False) + noise[:, k]).clamp(lo, hi)
-        out["pose"][:, k], out["pose_dot"][:, k], out["forces"][:, k] = q, qd, force
-        out["pose_ddot"][:, k] = forward_dynamics(q, qd, force, params)
-        if k + 1 < ff.shape[1]:
-            q, qd = rk4_step(q, qd, force, cfg.dt, params, substeps=cfg.substeps)
-            check_state(q, qd, params, k + 1)
-        if progress is not None:
-            progress.update(q.shape[0])
+    checked = 0  # samples [0, checked) passed the workspace check
+    try:
+        for k in range(ff.shape[1]):
+            desired = ref.pose_ddot[:, k] + kp * (ref.pose[:, k] - q) + kd * (ref.pose_dot[:, k] - qd)
+            force = (inverse_dynamics(q, qd, desired, params, check=False) + noise[:, k]).clamp(lo, hi)
+            out["pose"][:, k], out["pose_dot"][:, k], out["forces"][:, k] = q, qd, force
+            if (k + 1) % CHECK_EVERY == 0:
+                checked = _check_samples(out, params, checked, k + 1)
+            out["pose_ddot"][:, k] = accel = forward_dynamics(q, qd, force, params)
+            if k + 1 < ff.shape[1]:
+                q, qd = rk4_step(q, qd, force, cfg.dt, params, substeps=cfg.substeps, accel=accel)
+            if progress is not None:
+                progress.update(q.shape[0])
+        _check_samples(out, params, checked, ff.shape[1])
+    except RuntimeError:  # a solve on a state far outside the workspace: name the first bad sample
+        _check_samples(out, params, checked, k)
+        check_state(q, qd, params, k)  # the state of sample k, recorded or not
+        raise
     out["forces_feedforward"] = ff
     out["forces_excitation"] = noise
     return out
+
+
+# The tracking loop checks the workspace once per this many samples, vectorised over the block (a
+# check per sample costs a sync each); a state that left it is still named by its own sample.
+CHECK_EVERY = 100
+
+
+def _check_samples(out: dict[str, torch.Tensor], params: StewartParams, start: int, stop: int) -> int:
+    """Raise :class:`~hcdrnn.errors.SimulationError` for the first recorded state of samples
+    ``[start, stop)`` outside the workspace; returns ``stop``."""
+    bad = first_failed_step(out["pose"][:, start:stop], out["pose_dot"][:, start:stop], params)
+    if bad is not None:
+        check_state(out["pose"][:, start + bad], out["pose_dot"][:, start + bad], params, start + bad)
+    return stop
 
 
 def _paper_references(cfg: GeneratorConfig, duration: float) -> tuple[list[Trajectory], list[int]]:

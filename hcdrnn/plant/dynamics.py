@@ -51,8 +51,8 @@ from hcdrnn.plant.params import PlantBatch, PlantTensors, StewartParams
 def _inertia_entries(pt: PlantTensors):
     """The platform inertia as a 3×3 nested sequence for :func:`_matvec`: Python floats for one plant,
     (1, B) tensors for a :class:`PlantBatch` (``inertia`` (B, 3, 3))."""
-    if pt.inertia.ndim == 2:
-        return pt.inertia.tolist()
+    if pt.inertia_float is not None:
+        return pt.inertia_float
     return pt.inertia.permute(1, 2, 0).unsqueeze(2)  # [i][j] -> (1, B)
 
 
@@ -69,9 +69,9 @@ def _wrench(geo: _Geometry, pt: PlantTensors, v: Vec, omega: Vec, acc: Vec, alph
     ``v``, ``omega``, ``acc``, ``alpha``: the platform origin's velocity, angular velocity,
     acceleration and angular acceleration (components of shape (1, B)).
     """
-    g = pt.g.tolist()
+    g = pt.g_float
     # Platform: force at the COM; moment about the COM from body-frame inertia, moved to the origin.
-    r = _matvec(geo.R, pt.c.tolist())
+    r = _matvec(geo.R, pt.c_float)
     a_com = _add(acc, _cross(alpha, r), _cross(omega, _cross(omega, r)))
     force = tuple(pt.m * (a_com[k] - g[k]) for k in range(3))
     inertia = _inertia_entries(pt)
@@ -164,7 +164,7 @@ def _task_mass_matrix(geo: _Geometry, pt: PlantTensors, jx: torch.Tensor) -> tor
     k1, k2 = pt.e1 * inv_l, pt.e2 * inv_l
     beta = pt.m1 * k1**2 + pt.m2 * (k2**2 - 2.0 * k2) + pt.it * inv_l**2  # (6, B)
     alpha = pt.m2 + beta
-    r = _matvec(geo.R, pt.c.tolist())
+    r = _matvec(geo.R, pt.c_float)
     # Σ weight · GᵀG over the legs (weight α_i at R b_i) and the platform (weight m at r).
     s0 = alpha.sum(0, keepdim=True) + pt.m  # (1, B)
     s1 = [(alpha * geo.rb[k]).sum(0, keepdim=True) + pt.m * r[k] for k in range(3)]
@@ -231,8 +231,8 @@ def energy(q: torch.Tensor, qd: torch.Tensor, params: StewartParams | PlantBatch
     _check_rows(pt, q.shape[1])
     geo = _geometry(q, pt)
     v, omega, _, _ = _platform_motion(q, qd)
-    g = pt.g.tolist()
-    r = _matvec(geo.R, pt.c.tolist())
+    g = pt.g_float
+    r = _matvec(geo.R, pt.c_float)
     v_com = _add(v, _cross(omega, r))
     w_body = _matvec(_transpose(geo.R), omega)
     kinetic = 0.5 * pt.m * _dot(v_com, v_com) + 0.5 * _dot(w_body, _matvec(_inertia_entries(pt), w_body))

@@ -57,6 +57,11 @@ class PlantTensors(NamedTuple):
     it: float  # transverse inertia of both leg parts together, about their own COMs
     ia: float  # axial inertia of both leg parts together
     g: torch.Tensor  # (3,) gravity
+    # the same values as Python floats (rounded to ``dtype``), for the dynamics' component arithmetic:
+    # a ``.tolist()`` inside the dynamics would cost a sync per call and break ``torch.compile`` graphs
+    c_float: tuple[float, ...] = ()
+    g_float: tuple[float, ...] = ()
+    inertia_float: tuple[tuple[float, ...], ...] | None = None  # None for a PlantBatch (per-row inertia)
 
 
 def _shape_of(value: Any) -> tuple[int, ...]:
@@ -193,6 +198,9 @@ class StewartParams:
                 ia=self.leg_lower_inertia[2] + self.leg_upper_inertia[2],
                 g=t(self.gravity),
             )
+            pt = self._cache[key]
+            self._cache[key] = pt._replace(c_float=tuple(pt.c.tolist()), g_float=tuple(pt.g.tolist()),
+                                           inertia_float=tuple(map(tuple, pt.inertia.tolist())))
         return self._cache[key]
 
     def replace(self, **changes: Any) -> "StewartParams":
@@ -295,6 +303,7 @@ class PlantBatch:
             self._cache[key] = base._replace(
                 m=self.platform_mass.to(dtype=dtype, device=device).reshape(1, -1),
                 inertia=self.platform_inertia.to(dtype=dtype, device=device),
+                inertia_float=None,
             )
         return self._cache[key]
 

@@ -21,15 +21,20 @@ def rk4_step(
     *,
     substeps: int = 1,
     disturbance: torch.Tensor | None = None,
+    accel: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Advance ``(q, q̇)`` by ``dt`` with ``forces`` (..., 6) held constant, in ``substeps`` RK4 steps."""
+    """Advance ``(q, q̇)`` by ``dt`` with ``forces`` (..., 6) held constant, in ``substeps`` RK4 steps.
+
+    ``accel``, if given, is ``forward_dynamics(q, qd, forces, params, disturbance)`` already computed
+    by the caller: the first stage reuses it instead of evaluating it again (the same numbers).
+    """
     h = dt / substeps
 
     def f(q_, qd_):
         return qd_, forward_dynamics(q_, qd_, forces, params, disturbance)
 
-    for _ in range(substeps):
-        k1q, k1v = f(q, qd)
+    for i in range(substeps):
+        k1q, k1v = (qd, accel) if i == 0 and accel is not None else f(q, qd)
         k2q, k2v = f(q + 0.5 * h * k1q, qd + 0.5 * h * k1v)
         k3q, k3v = f(q + 0.5 * h * k2q, qd + 0.5 * h * k2v)
         k4q, k4v = f(q + h * k3q, qd + h * k3v)
@@ -64,6 +69,20 @@ def check_state(q: torch.Tensor, qd: torch.Tensor, params: StewartParams, step: 
         check_legs(inverse_kinematics(q, params)[0], params)
     except Exception as exc:  # re-raise as a simulation error, keeping the message
         raise SimulationError(f"at step {step}: {exc}") from exc
+
+
+def first_failed_step(q: torch.Tensor, qd: torch.Tensor, params: StewartParams) -> int | None:
+    """The first sample ``k`` of the states ``q``, ``qd`` (B, T, 6) that :func:`check_state` would
+    reject in any row (None: all pass); one vectorised check instead of one per step."""
+    finite = torch.isfinite(q).all(-1) & torch.isfinite(qd).all(-1)  # (B, T)
+    length = inverse_kinematics(torch.where(finite[..., None], q, torch.zeros((), dtype=q.dtype)), params)[0]
+    ok = finite & torch.isfinite(length).all(-1)
+    if params.leg_length_min is not None:
+        ok &= (length >= params.leg_length_min).all(-1)
+    if params.leg_length_max is not None:
+        ok &= (length <= params.leg_length_max).all(-1)
+    bad = (~ok).any(0)  # (T,)
+    return int(bad.nonzero()[0]) if bool(bad.any()) else None
 
 
 def failed_rows(q: torch.Tensor, qd: torch.Tensor, params: StewartParams | PlantBatch) -> dict[int, str]:
