@@ -25,6 +25,7 @@ from hcdrnn.plant import (
 )
 from hcdrnn.plant.kinematics import cross, leg_geometry, rotation_matrix
 from hcdrnn.plant.simulate import check_state, first_failed_step, rk4_step
+from hcdrnn.shapes import broadcast_shapes
 from hcdrnn.plant.trajectories import HOME_POSE, PAPER_TRAJECTORIES
 from hcdrnn.plant.reference import LagrangianPlant
 
@@ -308,3 +309,15 @@ def _rejects(q, qd, plant) -> bool:
     except SimulationError:
         return True
     return False
+
+
+@pytest.mark.parametrize("shapes", [[(6,), (3, 6)], [(2, 1, 6), (4, 6), (1, 1, 6)], [(), (5,)], [(0, 6), (1, 6)], [(2, 6)]])
+def test_broadcast_shapes_equals_torch(shapes):
+    assert broadcast_shapes(*shapes) == torch.broadcast_shapes(*shapes)
+
+
+def test_broadcast_shapes_rejects_what_torch_rejects():
+    with pytest.raises(RuntimeError):
+        torch.broadcast_shapes((2, 6), (3, 6))
+    with pytest.raises(RuntimeError, match="cannot be broadcast"):
+        broadcast_shapes((2, 6), (3, 6))

@@ -30,6 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from hcdrnn.errors import ConfigError
+from hcdrnn.shapes import broadcast_shapes
 
 __all__ = ["TSFuzzyConfig", "TSFuzzyModel", "fit_ts_fuzzy", "regressors"]
 
@@ -126,7 +127,7 @@ class TSFuzzyModel(nn.Module):
         ys = pose_hist[..., pose_hist.shape[-2] - cfg.n_y :, :].to(dtype)  # (..., n_y, n_out) oldest first
         up = force_hist[..., force_hist.shape[-2] - (cfg.n_u - 1) :, :].to(dtype)  # (..., n_u−1, n_f)
         U = U.to(dtype)
-        batch = torch.broadcast_shapes(ys.shape[:-2], up.shape[:-2], U.shape[:-2])
+        batch = broadcast_shapes(ys.shape[:-2], up.shape[:-2], U.shape[:-2])
         ys = ys.expand(*batch, *ys.shape[-2:])
         useq = torch.cat([up.expand(*batch, *up.shape[-2:]), U.expand(*batch, *U.shape[-2:])], dim=-2)
         ylist = list(ys.unbind(-2))  # newest last

@@ -59,6 +59,7 @@ import torch
 from torch import Tensor, nn
 
 from hcdrnn.errors import ConfigError
+from hcdrnn.shapes import broadcast_shapes
 from hcdrnn.models.registry import ModelConfig, build_model, list_models, register_model
 
 __all__ = ["Cascade", "PredictorArray", "PredictorArrayConfig", "Windows", "make_windows"]
@@ -301,7 +302,7 @@ class PredictorArray(nn.Module):
             raise ConfigError(f"forces must be (..., {cfg.hp}, {cfg.n_forces}), got {tuple(forces.shape)}")
         ypast = (pose_hist[..., pose_hist.shape[-2] - cfg.n_y :, :] - self.pose_mean) / self.pose_scale
         upast = force_hist[..., force_hist.shape[-2] - (cfg.n_u - 1) :, :]
-        batch = torch.broadcast_shapes(ypast.shape[:-2], upast.shape[:-2], forces.shape[:-2])
+        batch = broadcast_shapes(ypast.shape[:-2], upast.shape[:-2], forces.shape[:-2])
         useq = torch.cat([upast.expand(*batch, *upast.shape[-2:]), forces.expand(*batch, *forces.shape[-2:])], dim=-2)
         return ypast.expand(*batch, *ypast.shape[-2:]), (useq - self.force_mean) / self.force_scale
 

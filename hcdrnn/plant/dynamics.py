@@ -23,6 +23,7 @@ from __future__ import annotations
 import torch
 
 from hcdrnn.errors import ConfigError
+from hcdrnn.shapes import broadcast_shapes
 from hcdrnn.plant.kinematics import (
     Vec,
     _add,
@@ -130,7 +131,7 @@ def inverse_dynamics(
         length limits or a near-singular Jacobian (naming leg and sample). Turn off only in hot
         loops over poses already checked.
     """
-    shape = torch.broadcast_shapes(q.shape, qd.shape, qdd.shape)[:-1]
+    shape = broadcast_shapes(q.shape, qd.shape, qdd.shape)[:-1]
     q, qd, qdd = (_rows(x.expand(*shape, 6)) for x in (q, qd, qdd))
     pt = params.tensors(q.dtype, q.device)
     _check_rows(pt, q.shape[1])
@@ -200,7 +201,7 @@ def forward_dynamics(
     Solves ``M_x [p̈; α] = J_xᵀ (F + d) − w₀(q, q̇)``, then ``η̈ = E⁻¹ (α − Ė η̇)``.
     """
     total = forces if disturbance is None else forces + disturbance
-    shape = torch.broadcast_shapes(q.shape, qd.shape, total.shape)[:-1]
+    shape = broadcast_shapes(q.shape, qd.shape, total.shape)[:-1]
     q_flat = q.expand(*shape, 6).reshape(-1, 6)
     qr, qdr = _rows(q_flat), _rows(qd.expand(*shape, 6))
     pt = params.tensors(q.dtype, q.device)

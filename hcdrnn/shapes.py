@@ -1,0 +1,25 @@
+"""Shape helpers shared by the plant, the models and the controllers."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+__all__ = ["broadcast_shapes"]
+
+
+def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
+    """The broadcast of ``shapes`` (NumPy rules), as :func:`torch.broadcast_shapes` computes it.
+
+    Pure Python on concrete sizes: :func:`torch.broadcast_shapes` imports sympy on its first call
+    (about 0.7 s), which would land on a controller's first real-time step.
+    """
+    ndim = max((len(s) for s in shapes), default=0)
+    out = []
+    for dims in zip(*((1,) * (ndim - len(s)) + tuple(s) for s in shapes)):
+        sizes = {int(d) for d in dims if d != 1}
+        if len(sizes) > 1:
+            raise RuntimeError(f"shapes {[tuple(s) for s in shapes]} cannot be broadcast together")
+        out.append(sizes.pop() if sizes else 1)
+    return torch.Size(out)
