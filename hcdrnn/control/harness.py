@@ -210,8 +210,14 @@ def run_closed_loop(
     mask_failures: bool = False,
     row_disturbances: PulseBatch | Sequence[Sequence[Pulse]] | None = None,
     noise: tuple[torch.Tensor | None, torch.Tensor | None] | None = None,
+    steps: int | None = None,
 ) -> ClosedLoopResult:
     """Run ``controller`` on ``plant`` along ``reference`` (N samples at ``config.dt``).
+
+    ``steps`` (default N) runs only the first ``steps`` samples: the controller's reference window
+    still reads the reference beyond them, so a reference longer than the run is the *preview* a
+    predictive controller sees past the scored path's end. Past the reference's own last sample the
+    window repeats that sample.
 
     The plant starts on the reference's first pose and rate unless ``initial_pose``/``initial_rate``
     (B, 6) are given. ``batch`` independent copies run together (e.g. different noise draws). When
@@ -248,7 +254,9 @@ def run_closed_loop(
     for name, value in per_row.items():
         if value is not None and _rows_of(name, value) != batch:
             raise ConfigError(f"{name} has {_rows_of(name, value)} rows but the batch has {batch}")
-    n = len(reference)
+    n = len(reference) if steps is None else int(steps)
+    if not 1 <= n <= len(reference):
+        raise ConfigError(f"steps must lie in 1..{len(reference)} (the reference's length), got {steps}")
     for name, value in (("pose noise", pose_noise), ("rate noise", rate_noise)):
         if value is not None and tuple(value.shape) != (batch, n, 6):
             raise ConfigError(f"{name} must have shape ({batch}, {n}, 6), got {tuple(value.shape)}")

@@ -437,10 +437,19 @@ class NMPCController:
         it is and lets the current error decay geometrically over the horizon instead of asking for
         it to vanish at once. ``α = 0`` (the default, the paper) tracks ``w`` itself. The closed-loop
         error is always measured against ``w``.
+    prehistory
+        ``(poses, forces)``, each ``(B or 1, L, 6)``: ``y(−L) … y(−1)`` and ``u(−L) … u(−1)``, handed to
+        the predictor's ``prime`` at every ``reset`` so that its history (and recurrent state) starts
+        consistent with a plant already moving; ``forces[:, -1]`` should be ``initial_force``. None
+        (default): the predictor assumes the plant at rest before the first step.
     """
 
     def __init__(self, problem: NMPCProblem, *, initial_force: Tensor | None = None,
-                 reference_smoothing: float | Sequence[float] | Tensor = 0.0) -> None:
+                 reference_smoothing: float | Sequence[float] | Tensor = 0.0,
+                 prehistory: tuple[Tensor, Tensor] | None = None) -> None:
+        if prehistory is not None and not callable(getattr(problem.predictor, "prime", None)):
+            raise ConfigError(f"{type(problem.predictor).__name__} has no prime(): it cannot take a prehistory")
+        self.prehistory = prehistory
         alpha = torch.as_tensor(reference_smoothing, dtype=problem.dtype).reshape(-1)  # (1,) or (B,)
         if alpha.numel() == 0 or not bool(((alpha >= 0) & (alpha < 1)).all()):
             raise ConfigError(f"reference_smoothing must lie in [0, 1) (a number or one per row), got {reference_smoothing}")
@@ -452,6 +461,8 @@ class NMPCController:
 
     def reset(self, batch: int = 1) -> None:
         self.problem.predictor.reset(batch)
+        if self.prehistory is not None:
+            self.problem.predictor.prime(*self.prehistory)
         self._plan: Tensor | None = None  # (B, H_u, 6) last plan (or the hold)
         self._last: Tensor | None = None  # (B, 6) forces returned last
         self.output_violations = 0  # predicted output-bound violations, summed over steps

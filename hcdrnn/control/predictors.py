@@ -78,7 +78,8 @@ class _HistoryPredictor:
 
     After :meth:`observe` at time ``t``: ``pose_hist (B, n_y, 6)`` holds ``y(t−n_y+1) … y(t)`` and
     ``force_hist (B, n_u−1, 6)`` holds ``u(t−n_u+1) … u(t−1)``, oldest first. At the first step after
-    :meth:`reset` both are filled by repeating ``y(t)`` and ``u(t−1)`` (the plant assumed at rest).
+    :meth:`reset` both are filled by repeating ``y(t)`` and ``u(t−1)`` (the plant assumed at rest),
+    unless :meth:`prime` gave the samples before it.
     Non-finite measured entries are replaced by the newest valid history value (zero at the first
     step), so a bad sensor sample cannot poison the history.
     """
@@ -94,6 +95,32 @@ class _HistoryPredictor:
         self.pose_hist: Tensor | None = None  # (B, n_y, 6)
         self.force_hist: Tensor | None = None  # (B, n_u-1, 6)
         self.plan: Tensor | None = None  # (B, H_p, 6) the plan committed at the previous step
+
+    def prime(self, poses: Tensor, forces: Tensor) -> None:
+        """Start from a pre-history instead of the plant at rest (call after :meth:`reset`).
+
+        ``poses`` ``y(−L) … y(−1)`` and ``forces`` ``u(−L) … u(−1)``, each ``(B or 1, L, 6)`` oldest
+        first, ``L ≥ max(n_y, n_u)``: the samples before the first :meth:`observe` (at ``t = 0``, whose
+        ``u(t−1)`` should be ``forces[:, -1]``). Afterwards the predictor stands as if it had observed
+        ``t = −1`` and committed ``u(−1)`` held over the horizon.
+        """
+        poses, forces = self._check_prehistory(poses, forces)
+        self.pose_hist = poses[:, -self.n_y:].clone()
+        self.force_hist = forces[:, forces.shape[1] - self.n_u : -1].clone()  # u(−n_u) … u(−2)
+        self.plan = forces[:, -1:].repeat(1, self.hp, 1)
+
+    def _check_prehistory(self, poses: Tensor, forces: Tensor) -> tuple[Tensor, Tensor]:
+        poses, forces = (torch.as_tensor(x).detach().to(self.dtype) for x in (poses, forces))
+        need = max(self.n_y, self.n_u)
+        if poses.ndim != 3 or poses.shape != forces.shape or poses.shape[-1] != 6 or poses.shape[1] < need:
+            raise ConfigError(f"prime needs poses and forces of one shape (B, L >= {need}, 6), "
+                              f"got {tuple(poses.shape)} and {tuple(forces.shape)}")
+        if poses.shape[0] not in (1, self.batch):
+            raise ConfigError(f"prime: pre-history of {poses.shape[0]} rows for a batch of {self.batch}")
+        if not (bool(torch.isfinite(poses).all()) and bool(torch.isfinite(forces).all())):
+            raise ConfigError("prime: the pre-history must be finite")
+        shape = (self.batch, *poses.shape[1:])
+        return poses.expand(shape), forces.expand(shape)
 
     def _push(self, measurement: Measurement, last_force: Tensor) -> None:
         y = measurement.pose.detach().to(self.dtype).reshape(-1, 6)  # (B, 6)
@@ -138,7 +165,9 @@ class ArrayPredictor(_HistoryPredictor):
     solver's many trial evaluations of ``predict`` never change the state (the last plain one is
     remembered: when it was the plan applied, as it usually is, its state is reused instead of
     re-running the array, bit for bit the same). At the first step after
-    :meth:`reset` the state is ``array.initial_state((B,))``. A batch row whose state turns non-finite
+    :meth:`reset` the state is ``array.initial_state((B,))``, or the state :meth:`prime` warmed along a
+    pre-history. ``hp`` below the array's own horizon uses its first ``hp`` levels (the last planned
+    force held for the deeper ones, whose outputs are dropped). A batch row whose state turns non-finite
     (e.g. after an absurd measurement) is reset to the initial state.
 
     **Precision.** The array is evaluated in ``dtype`` (default float64) on a copy when its own dtype
@@ -148,14 +177,38 @@ class ArrayPredictor(_HistoryPredictor):
     keep the array's own dtype. Gradients flow to ``U`` only in effect.
     """
 
-    def __init__(self, array: Any, dtype: torch.dtype | None = torch.float64) -> None:
+    def __init__(self, array: Any, dtype: torch.dtype | None = torch.float64, hp: int | None = None) -> None:
         cfg = array.config
         if cfg.n_outputs != 6 or cfg.n_forces != 6:
             raise ConfigError(f"ArrayPredictor needs 6 outputs and 6 forces, got {cfg.n_outputs}, {cfg.n_forces}")
+        hp = cfg.hp if hp is None else hp
+        if not 1 <= hp <= cfg.hp:
+            raise ConfigError(f"ArrayPredictor hp must lie in 1..{cfg.hp} (the array's levels), got {hp}")
         own = next(iter(array.parameters())).dtype
         dtype = own if dtype is None else dtype
         self.array = array if dtype == own else copy.deepcopy(array).to(dtype)
-        super().__init__(cfg.hp, cfg.n_u, cfg.n_y, dtype)
+        super().__init__(hp, cfg.n_u, cfg.n_y, dtype)
+
+    def _levels(self, forces: Tensor) -> Tensor:
+        """``(..., H_p, 6)`` forces padded to the array's own horizon (the last one held)."""
+        extra = self.array.config.hp - forces.shape[-2]
+        return forces if extra == 0 else torch.cat([forces, forces[..., -1:, :].expand(*forces.shape[:-2], extra, 6)], -2)
+
+    def prime(self, poses: Tensor, forces: Tensor) -> None:
+        """As :meth:`_HistoryPredictor.prime`; the recurrent state is warmed along the pre-history: the
+        array is run at every time ``τ`` of it that has full lags (``τ ≥ −L + max(n_y, n_u) − 1``) up to
+        ``τ = −2``, each with the pre-history's forces ``u(τ) …`` as the plan (``u(−1)`` held beyond)."""
+        poses, forces = self._check_prehistory(poses, forces)
+        length, hp = poses.shape[1], self.array.config.hp
+        ahead = torch.cat([forces, forces[:, -1:].expand(-1, hp, -1)], 1)
+        state = self.array.initial_state((self.batch,))
+        with torch.no_grad():
+            for i in range(max(self.n_y, self.n_u) - 1, length - 1):
+                _, state = self.array.step(poses[:, i + 1 - self.n_y : i + 1], forces[:, i + 1 - self.n_u : i],
+                                           ahead[:, i : i + hp], state)
+        super().prime(poses, forces)
+        self.state = _repair_state(state, self.array.initial_state((self.batch,)))
+        self._last_eval = None
 
     def reset(self, batch: int = 1) -> None:
         super().reset(batch)
@@ -173,7 +226,7 @@ class ArrayPredictor(_HistoryPredictor):
             after = seen[1]  # the solver already evaluated this plan from this state: same numbers
         else:
             with torch.no_grad():
-                _, after = self.array.step(self.pose_hist, self.force_hist, plan, self.state)
+                _, after = self.array.step(self.pose_hist, self.force_hist, self._levels(plan), self.state)
         self.state = _repair_state(after, self.array.initial_state((self.pose_hist.shape[0],)))
         self._last_eval = None
         self._push(measurement, last_force)
@@ -183,10 +236,10 @@ class ArrayPredictor(_HistoryPredictor):
         grow = lambda x: x.expand(*lead, *x.shape)  # noqa: E731 - member states need explicit batch axes
         state = tree_map(grow, self.state) if lead else self.state
         forces = forces.to(self.dtype)
-        pose, after = self.array.step(grow(self.pose_hist), grow(self.force_hist), forces, state)
+        pose, after = self.array.step(grow(self.pose_hist), grow(self.force_hist), self._levels(forces), state)
         if not lead:  # kept: the plan applied is usually the last one evaluated, so observe can skip a pass
             self._last_eval = (forces.detach().clone(), tree_map(lambda x: x.detach(), after))
-        return pose
+        return pose[..., : self.hp, :]
 
 
 def _repair_state(state: Any, initial: Any) -> Any:
@@ -242,6 +295,9 @@ class PlantPredictor:
 
     def commit(self, forces: Tensor) -> None:
         pass
+
+    def prime(self, poses: Tensor, forces: Tensor) -> None:
+        """Nothing to do: the oracle starts from the measured pose and rate."""
 
 
 class LinearPredictor(_HistoryPredictor):

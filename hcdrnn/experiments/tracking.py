@@ -10,6 +10,14 @@ Judgement calls (REPORT.md and docs/results.md repeat them):
   ablation ``sinusoid_link1`` (legs 2–6 held at their initial force).
 * The NMPCs start from ``u(−1)`` = the inverse-dynamics forces at the initial state, so the
   rate limit does not let a hovering platform fall at the first sample.
+* The NMPCs' predictors start from ``PREHISTORY_SAMPLES = 20`` samples of the path's own past
+  (poses, and the inverse-dynamics forces along it; at rest for the step path), the recurrent
+  arrays' state warmed along them (:func:`prehistory`), instead of assuming the plant at rest while
+  it starts on the path at 0.6 m/s per axis. The metrics give the IAE before and after
+  ``START_TRANSIENT = 0.2`` s apart.
+* **End-of-path rule**, one for every controller: past a path's end the reference continues the
+  path's own formula (``PATH_PREVIEW = 10`` samples, the longest H_p); the run and its scoring stop
+  at the end. (Repeating the last sample made the H_p = 10 NMPCs brake in the last 0.1 s.)
 * The NMPCs on the ARX and TS fuzzy models plan over ``HISTORY_MODEL_HP = 10`` samples.
 * Every NMPC with the Gauss–Newton solver runs ``NMPC_ITERATIONS = 1`` iteration per sample from the
   shifted previous plan (the real-time iteration scheme); more iterations change the IAE on path (27)
@@ -47,7 +55,7 @@ from hcdrnn.control import (
 from hcdrnn.control.baselines import ComputedTorqueController, PIDController, SlidingModeController
 from hcdrnn.control.fuzzy import fit_ts_fuzzy
 from hcdrnn.control.nmpc import NMPCController, NMPCProblem
-from hcdrnn.control.predictors import ArrayPredictor, HistoryModelPredictor, PlantPredictor, fit_arx
+from hcdrnn.control.predictors import ArrayPredictor, HistoryModelPredictor, LinearPredictor, PlantPredictor, fit_arx
 from hcdrnn.data.dataset import Dataset
 from hcdrnn.errors import ConfigError
 from hcdrnn.plant.dynamics import inverse_dynamics
@@ -60,6 +68,15 @@ from hcdrnn.plant.trajectories import HOME_POSE, POSE_NAMES, Trajectory, paper_s
 # The arrays use the H_p they were trained for; the oracle keeps H_p = 3 (it tracks, and is costly).
 HISTORY_MODEL_HP = 10
 NMPC_ITERATIONS = 1  # Gauss–Newton iterations per sample: the real-time iteration [J]
+# (H_p, H_u) of the NMPCs on learned models and of the oracle [J]
+LEARNED_HORIZONS = (HISTORY_MODEL_HP, 2)
+ORACLE_HORIZONS = (3, 2)
+# Samples of the path's own past (poses, and inverse-dynamics forces along it) that the NMPCs'
+# predictors start from, the recurrent arrays' state warmed along them [J]; 0: the plant at rest
+PREHISTORY_SAMPLES = 20
+# Reference samples past a path's end that every controller sees: the path's formula continued [J]
+PATH_PREVIEW = 10
+START_TRANSIENT = 0.2  # s: the metrics give the IAE before and after it apart
 STEP_REFERENCE_SMOOTHING = 0.9  # α of the reference trajectory in the step_smoothed ablation [J]
 PLANT_SUBSTEPS = 1  # RK4 steps per sample of the simulated plant [J]
 ORACLE_SUBSTEPS = PLANT_SUBSTEPS  # and inside the oracle's predictor: it predicts the plant exactly
@@ -67,18 +84,34 @@ ORACLE_SUBSTEPS = PLANT_SUBSTEPS  # and inside the oracle's predictor: it predic
 
 @dataclass(frozen=True)
 class Experiment:
+    """A closed-loop experiment. ``path(dt, t0=…, duration=…)`` samples the path's formula (its own
+    duration by default), also before 0 and past its end (:meth:`sample`)."""
+
     name: str
     title: str
-    path: Callable[[float], Trajectory]
+    path: Callable[..., Trajectory]
     start_on_path: bool = True
     disturbances: tuple[Pulse, ...] = ()
     reference_smoothing: float = 0.0  # α of the NMPCs' reference trajectory (0: track the path itself)
     fixed_forces: tuple[int, ...] = ()  # legs whose force the NMPCs hold at u(−1)
     nmpc_only: bool = False  # an NMPC ablation: the other controllers are not run
 
+    def sample(self, dt: float, before: int = 0, after: int = 0) -> Trajectory:
+        """The path from ``−before·dt`` to ``after`` samples past its end, continuing its own formula."""
+        if before < 0 or after < 0:
+            raise ConfigError(f"before and after must be >= 0 samples, got {before}, {after}")
+        ref = self.path(dt)
+        if before == after == 0:
+            return ref
+        span = float(ref.t[-1] - ref.t[0]) + (before + after) * dt
+        out = self.path(dt, t0=-before * dt, duration=span)
+        if len(out) != len(ref) + before + after:  # a path whose formula does not take t0 / duration
+            raise ConfigError(f"path of experiment {self.name!r} cannot be sampled outside its own span")
+        return out
 
-def _step_path(dt: float) -> Trajectory:
-    return paper_step(dt)
+
+def _step_path(dt: float, **kwargs) -> Trajectory:
+    return paper_step(dt, **kwargs)
 
 
 EXPERIMENTS = {
@@ -120,26 +153,68 @@ def initial_state(exp: Experiment, ref: Trajectory) -> tuple[torch.Tensor, torch
     return home, torch.zeros_like(home)
 
 
+@dataclass(frozen=True)
+class NMPCSetup:
+    """How the NMPCs of :func:`controller_factories` are posed (defaults: the module's constants).
+
+    ``horizons`` maps controller names to ``(H_p, H_u)``, overriding :data:`LEARNED_HORIZONS` and
+    :data:`ORACLE_HORIZONS` (an array's H_p cannot exceed the levels it was trained for);
+    ``prehistory`` is the number of the path's past samples the predictors start from (0: the plant
+    at rest before t = 0).
+    """
+
+    horizons: dict[str, tuple[int, int]] = field(default_factory=dict)
+    prehistory: int = PREHISTORY_SAMPLES
+
+    def __post_init__(self) -> None:
+        for name, hz in self.horizons.items():
+            if len(hz) != 2 or not 1 <= int(hz[1]) <= int(hz[0]):
+                raise ConfigError(f"horizons[{name!r}] must be (H_p, H_u) with 1 <= H_u <= H_p, got {hz}")
+        if self.prehistory < 0:
+            raise ConfigError(f"prehistory must be >= 0 samples, got {self.prehistory}")
+
+
+def prehistory(exps: Sequence[Experiment], plant: StewartParams, dt: float, samples: int) -> tuple[torch.Tensor, ...]:
+    """Poses ``y(−L) … y(−1)`` and forces ``u(−L) … u(−1)`` (each (len(exps), L, 6)) before each
+    experiment's start: the path's own past (at rest at the initial pose for a run that does not
+    start on its path) and ``u(τ)`` = the inverse-dynamics force at ``τ + 1``, so ``u(−1)`` is the
+    force the NMPCs assume at the first step."""
+    poses, forces = [], []
+    for e in exps:
+        ref = e.sample(dt, before=samples)
+        if e.start_on_path:
+            q, qd, qdd = (x[: samples + 1] for x in (ref.pose, ref.pose_dot, ref.pose_ddot))
+        else:
+            q = torch.tensor([HOME_POSE], dtype=torch.float64).expand(samples + 1, 6)
+            qd = qdd = torch.zeros_like(q)
+        poses.append(q[:-1])
+        forces.append(inverse_dynamics(q[1:], qd[1:], qdd[1:], plant))
+    return torch.stack(poses), torch.stack(forces)
+
+
 def controller_factories(plant: StewartParams, models: dict[str, torch.nn.Module], dataset: Dataset | None,
-                         dt: float = 0.01) -> dict[str, Callable[[torch.Tensor], Any]]:
+                         dt: float = 0.01, setup: NMPCSetup = NMPCSetup()) -> dict[str, Callable[[torch.Tensor], Any]]:
     """Name -> ``make(u_init, experiment=None)``: every controller of the comparison, built fresh per run.
 
     ``models`` maps zoo names (``hcdrnn``, ``drnn``, ``mlp``, ``gru``, ``hcdrnn_paper``) to trained
     predictor arrays; the linear ARX and TS fuzzy models are fitted here on the dataset's training
-    split; the oracle uses the true plant. The NMPCs take the experiment's reference smoothing and
-    fixed forces; ``make.nmpc`` tells the NMPCs from the rest.
+    split; the oracle uses the true plant. The NMPCs take the experiment's reference smoothing, fixed
+    forces and pre-history (``setup``); ``make.nmpc`` tells the NMPCs from the rest.
     """
-    def nmpc(predictor, solver="gauss_newton"):
+    def nmpc(label, predictor, solver="gauss_newton", oracle=False):
+        hp, hu = setup.horizons.get(label, ORACLE_HORIZONS if oracle else LEARNED_HORIZONS)
+
         def make(u0, exp: Experiment | Sequence[Experiment] | None = None):
             rows = [exp] if isinstance(exp, Experiment) else list(exp or [Experiment("default", "", paper_sinusoid)])
             fixed = {e.fixed_forces for e in rows}
             if len(fixed) > 1:
                 raise ConfigError(f"one batch of experiments needs one set of fixed forces, got {sorted(fixed)}")
-            model = predictor()
+            model = predictor(hp)
             iterations = NMPC_ITERATIONS if solver == "gauss_newton" else None
-            problem = NMPCProblem(model, hp=model.hp, solver=solver, iterations=iterations, fixed_forces=fixed.pop())
+            problem = NMPCProblem(model, hp=hp, hu=hu, solver=solver, iterations=iterations, fixed_forces=fixed.pop())
             smoothing = [e.reference_smoothing for e in rows]  # one per batch row
-            return NMPCController(problem, initial_force=u0, reference_smoothing=smoothing)
+            past = prehistory(rows, plant, dt, setup.prehistory) if setup.prehistory and not oracle else None
+            return NMPCController(problem, initial_force=u0, reference_smoothing=smoothing, prehistory=past)
         make.nmpc = True
         return make
 
@@ -148,18 +223,20 @@ def controller_factories(plant: StewartParams, models: dict[str, torch.nn.Module
               "hcdrnn_paper": "HCDRNN-NMPC (literal model)"}
     for name, label in labels.items():
         if name in models:
-            out[label] = nmpc(lambda m=models[name]: ArrayPredictor(m))
+            out[label] = nmpc(label, lambda hp, m=models[name]: ArrayPredictor(m, hp=hp))
     if "hcdrnn" in models:
-        out["HCDRNN-NMPC (paper solver)"] = nmpc(lambda m=models["hcdrnn"]: ArrayPredictor(m), solver="paper")
+        label = "HCDRNN-NMPC (paper solver)"
+        out[label] = nmpc(label, lambda hp, m=models["hcdrnn"]: ArrayPredictor(m, hp=hp), solver="paper")
     if dataset is not None:  # fitted on first use only, then shared by every run
         train = functools.cache(lambda: [(torch.as_tensor(r.pose), torch.as_tensor(r.forces))
                                          for r in dataset.split("train")])
-        arx = functools.cache(lambda: fit_arx(train(), hp=HISTORY_MODEL_HP))
+        arx = functools.cache(lambda: fit_arx(train()))
         fuzzy = functools.cache(lambda: fit_ts_fuzzy(train()))
-        out["Linear MPC (ARX)"] = nmpc(arx)
-        out["Fuzzy NMPC (TS)"] = nmpc(lambda: HistoryModelPredictor(fuzzy().predict, hp=HISTORY_MODEL_HP,
-                                                                    n_u=fuzzy().config.n_u, n_y=fuzzy().config.n_y))
-    out["Oracle NMPC (true plant)"] = nmpc(lambda: PlantPredictor(plant, dt, substeps=ORACLE_SUBSTEPS))
+        out["Linear MPC (ARX)"] = nmpc("Linear MPC (ARX)", lambda hp: LinearPredictor(arx().A, arx().B, arx().c, hp=hp))
+        out["Fuzzy NMPC (TS)"] = nmpc("Fuzzy NMPC (TS)", lambda hp: HistoryModelPredictor(
+            fuzzy().predict, hp=hp, n_u=fuzzy().config.n_u, n_y=fuzzy().config.n_y))
+    out["Oracle NMPC (true plant)"] = nmpc("Oracle NMPC (true plant)",
+                                           lambda hp: PlantPredictor(plant, dt, substeps=ORACLE_SUBSTEPS, hp=hp), oracle=True)
     out["PID"] = lambda u0, exp=None: PIDController(plant, dt=dt)
     out["Sliding mode"] = lambda u0, exp=None: SlidingModeController(plant)
     out["Computed torque (model-based)"] = lambda u0, exp=None: ComputedTorqueController(plant)
@@ -178,21 +255,24 @@ def _start(exp: Experiment, ref: Trajectory, plant: StewartParams) -> tuple[torc
     return q0, qd0, u0
 
 
-def run_experiment(exp: Experiment, make, plant: StewartParams, dt: float = 0.01) -> ClosedLoopResult:
-    """One controller on one experiment; the run stops where the plant leaves its workspace."""
+def run_experiment(exp: Experiment, make, plant: StewartParams, dt: float = 0.01,
+                   preview: int = PATH_PREVIEW) -> ClosedLoopResult:
+    """One controller on one experiment; the run stops where the plant leaves its workspace. The
+    controller sees ``preview`` samples of the path's formula past its end (the run stops at the end)."""
     ref = exp.path(dt)
     q0, qd0, u0 = _start(exp, ref, plant)
     config = ClosedLoopConfig(dt=dt, substeps=PLANT_SUBSTEPS, disturbances=exp.disturbances)
-    return run_closed_loop(plant, make(u0, exp), ref, config, initial_pose=q0, initial_rate=qd0,
-                           stop_on_failure=True)
+    return run_closed_loop(plant, make(u0, exp), exp.sample(dt, after=preview), config, initial_pose=q0,
+                           initial_rate=qd0, stop_on_failure=True, steps=len(ref))
 
 
 def run_experiments(exps: Sequence[Experiment], makes: dict[str, Callable], plant: StewartParams,
-                    dt: float = 0.01) -> dict[str, list[ClosedLoopResult]]:
+                    dt: float = 0.01, preview: int = PATH_PREVIEW) -> dict[str, list[ClosedLoopResult]]:
     """Several controllers on several experiments as *one* batched closed loop, cut apart.
 
     Row ``(c, b)`` is controller ``c`` on experiment ``b`` (a :class:`~hcdrnn.control.ControllerBank`):
-    it follows that path (held at its last pose after its end), starts from its initial state and
+    it follows that path (its formula continued for ``preview`` samples past its end, then held at
+    that last pose: the rows past their own end are cut off), starts from its initial state and
     feels its own disturbances; a row that leaves the workspace stops alone (``mask_failures``).
     Each result is cut to its experiment's length, or to the sample where it left the workspace, as
     :func:`run_experiment` would stop it. Rows are independent, so each equals the single run to
@@ -201,21 +281,22 @@ def run_experiments(exps: Sequence[Experiment], makes: dict[str, Callable], plan
     time per step covers its ``len(exps)`` rows at once.
     """
     refs = [e.path(dt) for e in exps]
-    n, k = max(len(r) for r in refs), len(makes)
+    longer = [e.sample(dt, after=preview) for e in exps]
+    steps, n, k = max(len(r) for r in refs), max(len(r) for r in longer), len(makes)
 
     def padded(x: torch.Tensor, hold: bool) -> torch.Tensor:  # (N, 6) -> (n, 6): last pose held, rates 0
         tail = x[-1:] if hold else torch.zeros_like(x[-1:])
         return torch.cat([x, tail.expand(n - len(x), 6)])
 
     stack = lambda xs: torch.stack(xs).repeat(k, 1, 1)  # noqa: E731 - (k·B, n, 6), controller-major
-    batch = Trajectory(torch.arange(n, dtype=torch.float64) * dt, stack([padded(r.pose, True) for r in refs]),
-                       stack([padded(r.pose_dot, False) for r in refs]),
-                       stack([padded(r.pose_ddot, False) for r in refs]), "batch")
+    batch = Trajectory(torch.arange(n, dtype=torch.float64) * dt, stack([padded(r.pose, True) for r in longer]),
+                       stack([padded(r.pose_dot, False) for r in longer]),
+                       stack([padded(r.pose_ddot, False) for r in longer]), "batch")
     q0, qd0, u0 = (torch.cat(x) for x in zip(*(_start(e, r, plant) for e, r in zip(exps, refs))))
     bank = ControllerBank({name: make(u0, exps) for name, make in makes.items()}, rows=len(exps))
     result = run_closed_loop(plant, bank, batch, ClosedLoopConfig(dt=dt, substeps=PLANT_SUBSTEPS),
                              initial_pose=q0.repeat(k, 1), initial_rate=qd0.repeat(k, 1), mask_failures=True,
-                             row_disturbances=[e.disturbances for e in exps] * k)
+                             row_disturbances=[e.disturbances for e in exps] * k, steps=steps)
     out: dict[str, list[ClosedLoopResult]] = {}
     for c, name in enumerate(makes):
         infos = [i.extra["controllers"][name] for i in result.infos]
@@ -238,6 +319,9 @@ def metrics(result: ClosedLoopResult) -> dict[str, Any]:
     times = np.array([i.solve_time for i in result.infos]) * 1e3
     row: dict[str, Any] = {f"IAE {a}": float(np.abs(err[:, i]).mean()) for i, a in enumerate(POSE_NAMES)}
     row["IAE xyz"] = float(np.abs(err[:, :3]).mean())
+    early = result.t.numpy() < START_TRANSIENT - 1e-9
+    for key, part in ((f"IAE xyz t < {START_TRANSIENT} s", early), (f"IAE xyz t >= {START_TRANSIENT} s", ~early)):
+        row[key] = float(np.abs(err[part, :3]).mean()) if part.any() else float("nan")
     for i, a in enumerate(POSE_NAMES[:3]):
         row[f"e{a} min"], row[f"e{a} max"] = float(err[:, i].min()), float(err[:, i].max())
     row["effort |dF| (N)"] = float(np.abs(np.diff(forces, axis=0)).sum(-1).mean())

@@ -68,20 +68,27 @@ def _sines(t: torch.Tensor, centre, terms) -> tuple[torch.Tensor, ...]:
 
 
 def paper_sinusoid(
-    dt: float = 0.01, *, omega: float = 3.0, amplitude: float = 0.2, x_offset: float = 1.5, duration: float | None = None
+    dt: float = 0.01, *, omega: float = 3.0, amplitude: float = 0.2, x_offset: float = 1.5, duration: float | None = None,
+    t0: float = 0.0,
 ) -> Trajectory:
-    """Eq. (27): x = −1.5 + 0.2 sin ωt (shifted by ``x_offset``), y = 0.2 sin ωt, z = 1 + 0.2 sin ωt."""
-    t = time_grid(2 * math.pi / omega if duration is None else duration, dt)
+    """Eq. (27): x = −1.5 + 0.2 sin ωt (shifted by ``x_offset``), y = 0.2 sin ωt, z = 1 + 0.2 sin ωt.
+
+    Sampled from ``t0`` (negative: the formula's past) over ``duration`` (default one period, 2π/ω).
+    """
+    t = t0 + time_grid(2 * math.pi / omega if duration is None else duration, dt)
     terms = {axis: [(amplitude, omega)] for axis in range(3)}
     pose, rate, acc = _sines(t, (-1.5 + x_offset, 0.0, 1.0, 0.0, 0.0, 0.0), terms)
     return Trajectory(t, pose, rate, acc, "sinusoid")
 
 
 def paper_two_frequency(
-    dt: float = 0.01, *, omega1: float = 3.0, omega2: float = 2.0, duration: float | None = None
+    dt: float = 0.01, *, omega1: float = 3.0, omega2: float = 2.0, duration: float | None = None, t0: float = 0.0
 ) -> Trajectory:
-    """Eq. (28): x = 0.2 sin ω₁t + 0.4 sin ω₂t, y = 0.2 sin ω₁t, z = 1 + 0.2 sin ω₂t (orientation 0)."""
-    t = time_grid(2 * math.pi / max(omega1, omega2) if duration is None else duration, dt)
+    """Eq. (28): x = 0.2 sin ω₁t + 0.4 sin ω₂t, y = 0.2 sin ω₁t, z = 1 + 0.2 sin ω₂t (orientation 0).
+
+    Sampled from ``t0`` over ``duration`` (default 2π / max(ω₁, ω₂)).
+    """
+    t = t0 + time_grid(2 * math.pi / max(omega1, omega2) if duration is None else duration, dt)
     terms = {0: [(0.2, omega1), (0.4, omega2)], 1: [(0.2, omega1)], 2: [(0.2, omega2)]}
     pose, rate, acc = _sines(t, HOME_POSE, terms)
     return Trajectory(t, pose, rate, acc, "two_frequency")
@@ -100,9 +107,12 @@ def _smooth_step(t: torch.Tensor, start: float, rise: float) -> tuple[torch.Tens
     return value, rate, acc
 
 
-def paper_step(dt: float = 0.01, *, duration: float = 10.0, rise_time: float = 0.0) -> Trajectory:
-    """Eq. (29): x = 3.5(u(t) − u(t−5)), y = 3(u(t) − u(t−1)), z = 5.3(u(t) − u(t−7)) cm from home."""
-    t = time_grid(duration, dt)
+def paper_step(dt: float = 0.01, *, duration: float = 10.0, rise_time: float = 0.0, t0: float = 0.0) -> Trajectory:
+    """Eq. (29): x = 3.5(u(t) − u(t−5)), y = 3(u(t) − u(t−1)), z = 5.3(u(t) − u(t−7)) cm from home.
+
+    Sampled from ``t0`` over ``duration`` (before t = 0 the platform is at home, at rest).
+    """
+    t = t0 + time_grid(duration, dt)
     pose = torch.tensor(HOME_POSE, dtype=torch.float64).repeat(t.shape[0], 1)
     rate, acc = torch.zeros_like(pose), torch.zeros_like(pose)
     for axis, (height_cm, end) in enumerate(((3.5, 5.0), (3.0, 1.0), (5.3, 7.0))):

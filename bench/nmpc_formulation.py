@@ -1,0 +1,101 @@
+"""How the NMPCs are posed, measured: horizons, pre-history, end-of-path preview (docs/nmpc-formulation.md).
+
+Runs the chosen NMPCs of :func:`hcdrnn.experiments.tracking.controller_factories` over a grid of
+``(H_p, H_u)`` on one or more experiments (batched, one process) and prints one row per controller,
+horizon and experiment: IAE over x, y, z (whole run, before and after ``START_TRANSIENT``), the force
+effort (mean Σ|ΔF| per sample), the largest force step and the share of force steps that change sign,
+and whether the run left the workspace.
+
+The horizons are chosen on the ``tuning`` path, which is none of the paper's experiments (the
+two-frequency family of eq. 28 at ω₁ = 2.5, ω₂ = 1.5 rad/s, 2.5 s), so that nothing is tuned on the
+experiments that the tables report::
+
+    python bench/nmpc_formulation.py --controllers "Linear MPC (ARX)" --hp 10 --hu 2 5 10
+    python bench/nmpc_formulation.py --experiments sinusoid --prehistory 0 --preview 0   # the old setting
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from hcdrnn.experiments import prediction, tracking  # noqa: E402
+from hcdrnn.plant.params import default_params  # noqa: E402
+from hcdrnn.plant.trajectories import paper_two_frequency  # noqa: E402
+
+TUNING = tracking.Experiment("tuning", "two-frequency family, ω₁ = 2.5, ω₂ = 1.5 rad/s (tuning only)",
+                             partial(paper_two_frequency, omega1=2.5, omega2=1.5))
+ARRAYS = {"HCDRNN-NMPC": "hcdrnn", "DRNN-NMPC": "drnn", "MLP-NMPC": "mlp", "GRU-NMPC": "gru"}
+
+
+def force_stats(forces: np.ndarray) -> dict[str, float]:
+    """Effort (mean Σ|ΔF| per sample), largest |ΔF| and the share of ΔF that reverse the previous step's sign."""
+    d = np.diff(forces, axis=0)  # (N−1, 6)
+    flips = (d[1:] * d[:-1] < 0).sum() / max(1, d[1:].size)
+    return {"effort": float(np.abs(d).sum(-1).mean()), "max |dF|": float(np.abs(d).max()), "sign flips": float(flips)}
+
+
+def study(controllers, experiments, grid, prehistory, preview, checkpoints="checkpoints", data="data/stewart.h5"):
+    """Rows of metrics for every controller × (H_p, H_u) × experiment."""
+    from hcdrnn.data.dataset import load_dataset
+
+    plant = default_params()
+    needed = [ARRAYS[c] for c in controllers if c in ARRAYS]
+    zoo, missing = prediction.load_zoo(checkpoints, [f"{n}_hp10" for n in needed])
+    if missing:
+        raise SystemExit(f"missing checkpoints {missing}")
+    models = {k.removesuffix("_hp10"): t.model for k, t in zoo.items()}
+    dataset = load_dataset(Path(data))
+    rows = []
+    for hp, hu in grid:
+        setup = tracking.NMPCSetup(horizons={c: (hp, hu) for c in controllers}, prehistory=prehistory)
+        makes = tracking.controller_factories(plant, models, dataset, setup=setup)
+        results = tracking.run_experiments(experiments, {c: makes[c] for c in controllers}, plant, preview=preview)
+        for c, runs in results.items():
+            for e, r in zip(experiments, runs):
+                m = tracking.metrics(r)
+                rows.append({"controller": c, "H_p": hp, "H_u": hu, "experiment": e.name,
+                             "IAE": m["IAE xyz"] if not r.failure else math.nan,
+                             "IAE start": m[f"IAE xyz t < {tracking.START_TRANSIENT} s"],
+                             "IAE steady": m[f"IAE xyz t >= {tracking.START_TRANSIENT} s"],
+                             **force_stats(r.forces[0].numpy()), "fallbacks": m["fallbacks"],
+                             "violations": m["force violations"], "failure": r.failure or ""})
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--controllers", nargs="+", default=["Oracle NMPC (true plant)", "Linear MPC (ARX)", "HCDRNN-NMPC"])
+    p.add_argument("--experiments", nargs="+", default=["tuning"],
+                   help=f"tuning or any of {list(tracking.EXPERIMENTS)}")
+    p.add_argument("--hp", nargs="+", type=int, default=[10])
+    p.add_argument("--hu", nargs="+", type=int, default=[2, 5, 10])
+    p.add_argument("--prehistory", type=int, default=tracking.PREHISTORY_SAMPLES)
+    p.add_argument("--preview", type=int, default=tracking.PATH_PREVIEW)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    known = {"tuning": TUNING, **tracking.EXPERIMENTS}
+    unknown = [e for e in args.experiments if e not in known]
+    if unknown:
+        p.error(f"unknown experiment(s) {unknown}; choose from {list(known)}")
+    grid = [(hp, hu) for hp in args.hp for hu in args.hu if hu <= hp]
+    rows = study(args.controllers, [known[e] for e in args.experiments], grid, args.prehistory, args.preview)
+    cols = ["controller", "H_p", "H_u", "experiment", "IAE", "IAE start", "IAE steady", "effort", "max |dF|",
+            "sign flips", "fallbacks", "violations", "failure"]
+    print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))
+    for r in rows:
+        cells = [f"{r[c]:.3g}" if isinstance(r[c], float) else str(r[c]) for c in cols]
+        print("| " + " | ".join(cells) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
