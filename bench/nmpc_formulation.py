@@ -6,9 +6,10 @@ horizon and experiment: IAE over x, y, z (whole run, before and after ``START_TR
 effort (mean Σ|ΔF| per sample), the largest force step and the share of force steps that change sign,
 and whether the run left the workspace.
 
-The horizons are chosen on the ``tuning`` path, which is none of the paper's experiments (the
-two-frequency family of eq. 28 at ω₁ = 2.5, ω₂ = 1.5 rad/s, 2.5 s), so that nothing is tuned on the
-experiments that the tables report::
+The horizons are chosen on the ``tuning`` paths, which are none of the paper's experiments (the
+two-frequency family of eq. 28 at ω₁ = 2.5, ω₂ = 1.5 rad/s, 2.5 s; and ``tuning_steps``, three
+steps from home at rest; ``tuning_disturbance``, the first with 0.3 N on leg 4 over 0.8–1.3 s), so
+that nothing is tuned on the experiments that the tables report::
 
     python bench/nmpc_formulation.py --controllers "Linear MPC (ARX)" --hp 10 --hu 2 5 10
     python bench/nmpc_formulation.py --experiments sinusoid --prehistory 0 --preview 0   # the old setting
@@ -27,12 +28,26 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from hcdrnn.control import Pulse  # noqa: E402
 from hcdrnn.experiments import prediction, tracking  # noqa: E402
 from hcdrnn.plant.params import default_params  # noqa: E402
-from hcdrnn.plant.trajectories import paper_two_frequency  # noqa: E402
+from hcdrnn.plant.trajectories import HOME_POSE, Trajectory, paper_two_frequency, time_grid  # noqa: E402
 
 TUNING = tracking.Experiment("tuning", "two-frequency family, ω₁ = 2.5, ω₂ = 1.5 rad/s (tuning only)",
                              partial(paper_two_frequency, omega1=2.5, omega2=1.5))
+
+
+def tuning_steps(dt: float = 0.01, *, t0: float = 0.0, duration: float = 2.0) -> Trajectory:
+    """Steps from home at rest, none of eq. (29)'s: +4 cm on y at 0.3 s, −3 cm on x at 1.0 s, +2 cm on z at 1.5 s."""
+    t = t0 + time_grid(duration, dt)
+    pose = torch.tensor(HOME_POSE, dtype=torch.float64).repeat(len(t), 1)
+    for axis, height, start in ((1, 0.04, 0.3), (0, -0.03, 1.0), (2, 0.02, 1.5)):
+        pose[:, axis] += height * (t >= start - 1e-9).to(t.dtype)
+    return Trajectory(t, pose, torch.zeros_like(pose), torch.zeros_like(pose), "tuning_steps")
+
+
+TUNING_STEPS = tracking.Experiment("tuning_steps", "steps from home at rest (tuning only)", tuning_steps,
+                                   start_on_path=False)
 ARRAYS = {"HCDRNN-NMPC": "hcdrnn", "DRNN-NMPC": "drnn", "MLP-NMPC": "mlp", "GRU-NMPC": "gru"}
 
 
@@ -43,7 +58,12 @@ def force_stats(forces: np.ndarray) -> dict[str, float]:
     return {"effort": float(np.abs(d).sum(-1).mean()), "max |dF|": float(np.abs(d).max()), "sign flips": float(flips)}
 
 
-def study(controllers, experiments, grid, prehistory, preview, checkpoints="checkpoints", data="data/stewart.h5"):
+TUNING_DISTURBANCE = tracking.Experiment("tuning_disturbance", "tuning path with 0.3 N on leg 4, 0.8–1.3 s",
+                                         TUNING.path, disturbances=(Pulse(leg=4, amplitude=0.3, start=0.8, end=1.3),))
+
+
+def study(controllers, experiments, grid, prehistory, preview, checkpoints="checkpoints", data="data/stewart.h5",
+          **setup):
     """Rows of metrics for every controller × (H_p, H_u) × experiment."""
     from hcdrnn.data.dataset import load_dataset
 
@@ -56,8 +76,8 @@ def study(controllers, experiments, grid, prehistory, preview, checkpoints="chec
     dataset = load_dataset(Path(data))
     rows = []
     for hp, hu in grid:
-        setup = tracking.NMPCSetup(horizons={c: (hp, hu) for c in controllers}, prehistory=prehistory)
-        makes = tracking.controller_factories(plant, models, dataset, setup=setup)
+        options = tracking.NMPCSetup(horizons={c: (hp, hu) for c in controllers}, prehistory=prehistory, **setup)
+        makes = tracking.controller_factories(plant, models, dataset, setup=options)
         results = tracking.run_experiments(experiments, {c: makes[c] for c in controllers}, plant, preview=preview)
         for c, runs in results.items():
             for e, r in zip(experiments, runs):
@@ -75,19 +95,24 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--controllers", nargs="+", default=["Oracle NMPC (true plant)", "Linear MPC (ARX)", "HCDRNN-NMPC"])
     p.add_argument("--experiments", nargs="+", default=["tuning"],
-                   help=f"tuning or any of {list(tracking.EXPERIMENTS)}")
+                   help=f"tuning, tuning_steps, tuning_disturbance or any of {list(tracking.EXPERIMENTS)}")
     p.add_argument("--hp", nargs="+", type=int, default=[10])
     p.add_argument("--hu", nargs="+", type=int, default=[2, 5, 10])
     p.add_argument("--prehistory", type=int, default=tracking.PREHISTORY_SAMPLES)
     p.add_argument("--preview", type=int, default=tracking.PATH_PREVIEW)
+    p.add_argument("--array-state", choices=("carry", "initial"), default=tracking.ARRAY_STATE)
+    p.add_argument("--disturbance-gain", type=float, default=tracking.DISTURBANCE_GAIN)
+    p.add_argument("--disturbance-profile", choices=("integrating", "constant"), default="integrating")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    known = {"tuning": TUNING, **tracking.EXPERIMENTS}
+    known = {e.name: e for e in (TUNING, TUNING_STEPS, TUNING_DISTURBANCE)} | tracking.EXPERIMENTS
     unknown = [e for e in args.experiments if e not in known]
     if unknown:
         p.error(f"unknown experiment(s) {unknown}; choose from {list(known)}")
     grid = [(hp, hu) for hp in args.hp for hu in args.hu if hu <= hp]
-    rows = study(args.controllers, [known[e] for e in args.experiments], grid, args.prehistory, args.preview)
+    rows = study(args.controllers, [known[e] for e in args.experiments], grid, args.prehistory, args.preview,
+                 array_state=args.array_state, disturbance_gain=args.disturbance_gain,
+                 disturbance_profile=args.disturbance_profile)
     cols = ["controller", "H_p", "H_u", "experiment", "IAE", "IAE start", "IAE steady", "effort", "max |dF|",
             "sign flips", "fallbacks", "violations", "failure"]
     print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))

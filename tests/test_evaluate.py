@@ -56,7 +56,7 @@ def test_closed_loop_stage_writes_tables_and_figures(workspace):
     metrics = pd.read_csv(out / "closed_loop_metrics.csv")
     assert (metrics["force violations"] == 0).all()
     for fig in ("fig6_sinusoid_path.png", "fig7_sinusoid_force1.png", "fig12_disturbance.png",
-                "fig13_disturbance_detail.png"):
+                "fig13_disturbance_detail.png", "sinusoid_error_log.png", "disturbance_error_log.png"):
         assert (out / fig).stat().st_size > 10_000
 
 

@@ -10,7 +10,7 @@ import torch
 from torch.utils._pytree import tree_leaves
 
 from hcdrnn.control import ClosedLoopConfig, StepInfo, run_closed_loop
-from hcdrnn.control.base import Measurement
+from hcdrnn.control.base import Measurement, ReferenceWindow
 from hcdrnn.control.nmpc import NMPCController, NMPCProblem
 from hcdrnn.control.predictors import ArrayPredictor, LinearPredictor, PlantPredictor
 from hcdrnn.errors import ConfigError
@@ -205,3 +205,106 @@ def test_metrics_split_the_start_up_from_the_steady_state():
     assert m[f"IAE xyz t < {tracking.START_TRANSIENT} s"] == pytest.approx(1e-3)
     assert m[f"IAE xyz t >= {tracking.START_TRANSIENT} s"] == pytest.approx(1e-5)
     assert m["IAE xyz"] == pytest.approx((20 * 1e-3 + 30 * 1e-5) / 50)
+
+
+def test_error_log_figure_draws_the_position_error_norm_on_a_log_scale():
+    from hcdrnn.control import ClosedLoopResult
+    from hcdrnn.experiments.figures import error_log
+
+    n = 6
+    t = torch.arange(n, dtype=D) * 0.01
+    ref = torch.zeros(1, n, 6, dtype=D)
+    pose = torch.zeros(1, n, 6, dtype=D)
+    pose[0, :, 0], pose[0, :, 1], pose[0, :, 3] = 3e-4, 4e-4, 1.0  # |e| over x, y, z = 5e-4; roll ignored
+    pose[0, 0] = 0.0  # no error at t = 0: drawn at the floor
+    res = ClosedLoopResult(t, pose, pose, ref, pose, pose, 0)
+    fig = error_log({"a": res}, "test")
+    ax = fig.axes[0]
+    assert ax.get_yscale() == "log"
+    np.testing.assert_allclose(ax.lines[0].get_ydata(), [1e-9] + [5e-4] * (n - 1), rtol=1e-12)
+
+
+def test_array_predictor_in_initial_state_mode_predicts_from_the_initial_state_every_step():
+    torch.manual_seed(0)
+    array = build_model("predictor_array").double()
+    g = torch.Generator().manual_seed(5)
+    stateless, fresh = ArrayPredictor(array, state="initial"), ArrayPredictor(array)
+    stateless.reset(1)
+    for _ in range(4):
+        pose = torch.tensor(HOME_POSE, dtype=D) + 0.01 * torch.randn(1, 6, generator=g, dtype=D)
+        force = 6 + torch.randn(1, 6, generator=g, dtype=D)
+        stateless.observe(meas(pose, force), force)
+        stateless.commit(force[:, None].repeat(1, array.config.hp, 1))
+    fresh.reset(1)
+    fresh.pose_hist, fresh.force_hist = stateless.pose_hist, stateless.force_hist
+    fresh.state = array.initial_state((1,))
+    U = 6 + torch.rand(1, array.config.hp, 6, dtype=D)
+    torch.testing.assert_close(stateless.predict(U), fresh.predict(U))
+    with pytest.raises(ConfigError, match="state"):
+        ArrayPredictor(array, state="frozen")
+
+
+# ------------------------------------------------------------------ offset-free tracking
+UNBOUNDED = dict(u_min=-math.inf, u_max=math.inf, du_max=math.inf, y_min=(-math.inf,) * 6, y_max=(math.inf,) * 6)
+
+
+def _closed_loop_with_bias(A, B, bias, gain, profile, steps=150, target=0.3):
+    """An ARX plant whose constant term the model lacks (a constant disturbance), under the NMPC on
+    the model; returns the final tracking error and the controller."""
+    eye = torch.eye(6, dtype=D)
+    model = LinearPredictor([a * eye for a in A], [b * eye for b in B], hp=5)
+    ctrl = NMPCController(NMPCProblem(model, hp=5, hu=5, solver="gauss_newton", y_scale=1.0, **UNBOUNDED),
+                          initial_force=torch.zeros(1, 6, dtype=D), disturbance_gain=gain, disturbance_profile=profile)
+    ctrl.reset(1)
+    ys, u_last = [torch.zeros(1, 6, dtype=D)] * len(A), torch.zeros(1, 6, dtype=D)
+    ref = torch.full((1, 6, 6), target, dtype=D)
+    for _ in range(steps):
+        u, _ = ctrl.step(Measurement(0.0, ys[-1], torch.zeros(1, 6, dtype=D), u_last),
+                         ReferenceWindow(ref, torch.zeros_like(ref), torch.zeros_like(ref)))
+        ys.append(bias + sum(a * ys[-1 - i] for i, a in enumerate(A)) + B[0] * u)
+        u_last = u
+    return float((ys[-1] - target).abs().max()), ctrl
+
+
+@pytest.mark.parametrize("A, profile", [([0.0], "constant"), ([2.0, -1.0], "integrating")],
+                         ids=["static plant, output offset", "double integrator, force bias"])
+def test_disturbance_estimate_removes_the_offset_a_constant_bias_leaves(A, profile):
+    off, _ = _closed_loop_with_bias(A, [0.1], 0.01, 0.0, profile)
+    on, ctrl = _closed_loop_with_bias(A, [0.1], 0.01, 0.5, profile)
+    assert off > 1e-3  # the model-based loop keeps an offset
+    assert on < 1e-8
+    torch.testing.assert_close(ctrl.disturbance, torch.full((1, 6), 0.01, dtype=D))  # d → the one-step bias
+
+
+def test_disturbance_estimate_is_the_filtered_one_step_error():
+    eye = torch.eye(6, dtype=D)
+    model = LinearPredictor([eye], [0.1 * eye], hp=3)
+    ctrl = NMPCController(NMPCProblem(model, hp=3, hu=3, solver="gauss_newton", y_scale=1.0, **UNBOUNDED),
+                          initial_force=torch.zeros(1, 6, dtype=D), disturbance_gain=0.25)
+    ref = torch.zeros(1, 4, 6, dtype=D)
+    win = ReferenceWindow(ref, ref, ref)
+    ctrl.reset(1)
+    u, _ = ctrl.step(Measurement(0.0, torch.zeros(1, 6, dtype=D), torch.zeros(1, 6, dtype=D), torch.zeros(1, 6, dtype=D)), win)
+    predicted = 0.1 * u  # ŷ(t+1|t) of the model y(t+1) = y(t) + 0.1 u(t)
+    y = predicted + 0.04
+    ctrl.step(Measurement(0.01, y, torch.zeros(1, 6, dtype=D), u), win)
+    torch.testing.assert_close(ctrl.disturbance, torch.full((1, 6), 0.25 * 0.04, dtype=D))
+    with pytest.raises(ConfigError):
+        NMPCController(ctrl.problem, disturbance_gain=1.5)
+    with pytest.raises(ConfigError):
+        NMPCController(ctrl.problem, disturbance_profile="ramp")
+
+
+def test_nmpc_controller_primes_its_predictor_at_the_first_step_of_every_run():
+    A, B, c, y, u = _arx_record(20)
+    pred = LinearPredictor(A, B, c, hp=3)
+    past = (torch.stack([y[2:10], y[3:11]]), torch.stack([u[2:10], u[3:11]]))  # two rows
+    ctrl = NMPCController(NMPCProblem(pred, hp=3, hu=3, solver="gauss_newton", **UNBOUNDED),
+                          initial_force=torch.stack([u[9], u[10]]), prehistory=past)
+    ref = torch.zeros(2, 4, 6, dtype=D)
+    for _ in range(2):  # a second run starts from the pre-history again
+        ctrl.reset(2)
+        ctrl.step(Measurement(0.0, torch.stack([y[10], y[11]]), torch.zeros(2, 6, dtype=D), torch.zeros(2, 6, dtype=D)),
+                  ReferenceWindow(ref, ref, ref))
+        torch.testing.assert_close(pred.pose_hist, torch.stack([y[9:11], y[10:12]]))
+        torch.testing.assert_close(pred.force_hist, torch.stack([u[8:10], u[9:11]]))

@@ -152,6 +152,40 @@ def test_gauss_newton_reaches_the_constrained_qp_optimum(u_lim):
     assert best * (1 - 1e-9) <= float(res.cost[0]) <= best * (1 + gap)
 
 
+def test_gauss_newton_with_sixty_decision_variables_reaches_the_ipopt_optimum():
+    """H_p = H_u = 10 (60 forces) on a linear model, with force-box and rate limits active: the
+    active-set Gauss–Newton step reaches the constrained QP optimum that IPOPT finds."""
+    ca = pytest.importorskip("casadi")
+    g = np.random.default_rng(3)
+    A = [0.6 * np.eye(6) + 0.03 * g.standard_normal((6, 6)), 0.2 * np.eye(6) + 0.03 * g.standard_normal((6, 6))]
+    B = [0.1 * (np.eye(6) + 0.2 * g.standard_normal((6, 6))), 0.03 * g.standard_normal((6, 6))]
+    pred = LinearPredictor([torch.tensor(a) for a in A], [torch.tensor(b) for b in B], hp=10)
+    pred.reset(1)
+    u_prev = np.clip(g.standard_normal(6), -0.5, 0.5)
+    for y in (g.standard_normal(6), g.standard_normal(6)):
+        pred.observe(meas(y, u_prev), torch.tensor(u_prev).reshape(1, 6))
+    R = 2 * g.standard_normal((10, 6))
+    lim = dict(u_min=-1.0, u_max=1.0, du_max=0.3, y_min=(-math.inf,) * 6, y_max=(math.inf,) * 6)
+    prob = NMPCProblem(pred, hp=10, hu=10, solver="gauss_newton", y_scale=0.5, iterations=20, **lim)
+    res = prob.solve(torch.tensor(R)[None], torch.tensor(u_prev)[None])
+    with torch.no_grad():  # the affine model Ŷ = φ + Γ U, read off the predictor exactly
+        phi = prob.predict(torch.zeros(1, 10, 6, dtype=D)).reshape(60).numpy()
+        gam = np.stack([prob.predict(torch.tensor(e).reshape(1, 10, 6)).reshape(60).numpy() - phi
+                        for e in np.eye(60)], axis=1)
+    U = ca.MX.sym("U", 60)
+    e = (ca.DM(R.ravel()) - ca.DM(phi) - ca.DM(gam) @ U) / 0.5
+    du = U - ca.vertcat(ca.DM(u_prev), U[:54])
+    nlp = {"x": U, "f": 0.8 * ca.sumsqr(e) + 0.2 * ca.sumsqr(du), "g": du}
+    solver = ca.nlpsol("qp", "ipopt", nlp, {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12})
+    sol = solver(x0=np.tile(u_prev, 10), lbx=-1.0, ubx=1.0, lbg=-0.3, ubg=0.3)
+    assert solver.stats()["success"]
+    x = np.array(sol["x"]).ravel()
+    assert np.abs(np.array(sol["g"])).max() > 0.3 - 1e-6 and np.abs(x).max() > 1 - 1e-6  # both limits bind
+    best = float(sol["f"])
+    assert best * (1 - 1e-9) <= float(res.cost[0]) <= best * (1 + 1e-7)
+    np.testing.assert_allclose(res.U[0].numpy().ravel(), x, atol=1e-4)
+
+
 def test_paper_solver_converges_to_its_fixed_point():
     """ΔU = ηρ1/(1+ηρ2)·Jᵀ(R−Ŷ) has the tracking least-squares optimum as fixed point (ρ2 only damps)."""
     pred, R, u_prev, phi, gam = _linear_case()

@@ -439,17 +439,34 @@ class NMPCController:
         error is always measured against ``w``.
     prehistory
         ``(poses, forces)``, each ``(B or 1, L, 6)``: ``y(−L) … y(−1)`` and ``u(−L) … u(−1)``, handed to
-        the predictor's ``prime`` at every ``reset`` so that its history (and recurrent state) starts
-        consistent with a plant already moving; ``forces[:, -1]`` should be ``initial_force``. None
-        (default): the predictor assumes the plant at rest before the first step.
+        the predictor's ``prime`` at the first step after every ``reset``, so that its history (and
+        recurrent state) starts consistent with a plant already moving; ``forces[:, -1]`` should be
+        ``initial_force``. None (default): the predictor assumes the plant at rest before the first step.
+    disturbance_gain
+        ``κ ∈ [0, 1]``, offset-free tracking (0, the default: off). The one-step prediction error
+        ``e(t) = y(t) − ŷ(t|t−1)`` (the previous solve's first prediction) is filtered,
+        ``d(t) = d(t−1) + κ (e(t) − d(t−1))``, and carried over the horizon as ``ŷ(t+k) + c_k d(t)``: the
+        cost's targets become ``R(t+k) − c_k d(t)``, so the Jacobian and the solver are unchanged.
+    disturbance_profile
+        ``c_k``: ``"integrating"`` (default) ``k(k+1)/2``, how a constant force bias on a double
+        integrator grows in a model that reads the measured poses; ``"constant"`` 1, an output offset.
     """
 
     def __init__(self, problem: NMPCProblem, *, initial_force: Tensor | None = None,
                  reference_smoothing: float | Sequence[float] | Tensor = 0.0,
-                 prehistory: tuple[Tensor, Tensor] | None = None) -> None:
+                 prehistory: tuple[Tensor, Tensor] | None = None, disturbance_gain: float = 0.0,
+                 disturbance_profile: str = "integrating") -> None:
         if prehistory is not None and not callable(getattr(problem.predictor, "prime", None)):
             raise ConfigError(f"{type(problem.predictor).__name__} has no prime(): it cannot take a prehistory")
+        if not 0.0 <= disturbance_gain <= 1.0:
+            raise ConfigError(f"disturbance_gain must lie in [0, 1], got {disturbance_gain}")
+        k = torch.arange(1, problem.hp + 1, dtype=problem.dtype)
+        profiles = {"integrating": k * (k + 1) / 2, "constant": torch.ones_like(k)}
+        if disturbance_profile not in profiles:
+            raise ConfigError(f"disturbance_profile must be one of {sorted(profiles)}, got {disturbance_profile!r}")
         self.prehistory = prehistory
+        self.disturbance_gain = float(disturbance_gain)
+        self._profile = profiles[disturbance_profile]  # c_k, (H_p,)
         alpha = torch.as_tensor(reference_smoothing, dtype=problem.dtype).reshape(-1)  # (1,) or (B,)
         if alpha.numel() == 0 or not bool(((alpha >= 0) & (alpha < 1)).all()):
             raise ConfigError(f"reference_smoothing must lie in [0, 1) (a number or one per row), got {reference_smoothing}")
@@ -461,12 +478,13 @@ class NMPCController:
 
     def reset(self, batch: int = 1) -> None:
         self.problem.predictor.reset(batch)
-        if self.prehistory is not None:
-            self.problem.predictor.prime(*self.prehistory)
+        self._prime_pending = self.prehistory is not None  # primed at the first step (the batch is known then)
         self._plan: Tensor | None = None  # (B, H_u, 6) last plan (or the hold)
         self._last: Tensor | None = None  # (B, 6) forces returned last
         self.output_violations = 0  # predicted output-bound violations, summed over steps
         self.fallbacks = 0  # batch rows that held u(t−1) instead of the solution, summed over steps
+        self.disturbance: Tensor | None = None  # (B, 6) the estimate d(t) (disturbance_gain > 0)
+        self._predicted: Tensor | None = None  # (B, 6) ŷ(t+1|t) of the last solve (NaN: none)
 
     def _previous_force(self, measurement: Measurement) -> Tensor:
         p = self.problem
@@ -490,6 +508,17 @@ class NMPCController:
         decay = alpha[:, None] ** torch.arange(1, p.hp + 1, dtype=p.dtype)  # α^k, (1 or B, H_p)
         return w[:, 1:] - decay[..., None] * error[:, None, :]
 
+    def _estimate(self, measurement: Measurement) -> Tensor:
+        """``d(t)`` (B, 6) from the filtered one-step prediction error; rows without a valid error keep theirs."""
+        y = measurement.pose.detach().to(self.problem.dtype).reshape(-1, 6)
+        if self.disturbance is None:
+            self.disturbance = torch.zeros_like(y)
+        if self._predicted is not None:
+            e = y - self._predicted
+            new = self.disturbance + self.disturbance_gain * (e - self.disturbance)
+            self.disturbance = torch.where(torch.isfinite(new), new, self.disturbance)
+        return self.disturbance
+
     def step(self, measurement: Measurement, reference: ReferenceWindow) -> tuple[Tensor, StepInfo]:
         start = time.perf_counter()
         p = self.problem
@@ -497,9 +526,14 @@ class NMPCController:
         batch = u_prev.shape[0]
         result, error = None, ""
         ok = torch.zeros(batch, dtype=torch.bool)
+        if self._prime_pending:  # outside the fallback: a pre-history that does not fit is a configuration error
+            p.predictor.prime(*self.prehistory)
+            self._prime_pending = False
         try:
             p.predictor.observe(measurement, u_prev)
             R = self._targets(measurement, reference)  # (B, H_p, 6) targets R(t+1) … R(t+H_p)
+            if self.disturbance_gain > 0:
+                R = R - self._profile[:, None] * self._estimate(measurement)[:, None, :]
             warm = None if self._plan is None else torch.cat([self._plan[:, 1:], self._plan[:, -1:]], dim=1)
             result = p.solve(R, u_prev, warm)
             finite = lambda x: torch.isfinite(x).flatten(1).all(1)  # noqa: E731
@@ -516,6 +550,9 @@ class NMPCController:
         except Exception as exc:  # pragma: no cover - a predictor that cannot store its plan
             error = error or f"{type(exc).__name__}: {exc}"
         self._plan, self._last = plan, forces
+        if self.disturbance_gain > 0:  # ŷ(t+1|t) of the plan applied, for the next step's error
+            nan = torch.full((batch, 6), math.nan, dtype=p.dtype)
+            self._predicted = nan if result is None else torch.where(ok[:, None], result.Y[:, 0].detach(), nan)
         if result is not None:
             self.output_violations += result.output_violations
         self.fallbacks += int((~ok).sum())

@@ -167,7 +167,9 @@ class ArrayPredictor(_HistoryPredictor):
     re-running the array, bit for bit the same). At the first step after
     :meth:`reset` the state is ``array.initial_state((B,))``, or the state :meth:`prime` warmed along a
     pre-history. ``hp`` below the array's own horizon uses its first ``hp`` levels (the last planned
-    force held for the deeper ones, whose outputs are dropped). A batch row whose state turns non-finite
+    force held for the deeper ones, whose outputs are dropped). ``state="initial"`` predicts from the
+    initial state at every step instead (the array as a stateless model of its input window): the
+    recurrent state then cannot feed the applied forces back into the next prediction. A batch row whose state turns non-finite
     (e.g. after an absurd measurement) is reset to the initial state.
 
     **Precision.** The array is evaluated in ``dtype`` (default float64) on a copy when its own dtype
@@ -177,10 +179,14 @@ class ArrayPredictor(_HistoryPredictor):
     keep the array's own dtype. Gradients flow to ``U`` only in effect.
     """
 
-    def __init__(self, array: Any, dtype: torch.dtype | None = torch.float64, hp: int | None = None) -> None:
+    def __init__(self, array: Any, dtype: torch.dtype | None = torch.float64, hp: int | None = None,
+                 state: str = "carry") -> None:
         cfg = array.config
         if cfg.n_outputs != 6 or cfg.n_forces != 6:
             raise ConfigError(f"ArrayPredictor needs 6 outputs and 6 forces, got {cfg.n_outputs}, {cfg.n_forces}")
+        if state not in ("carry", "initial"):
+            raise ConfigError(f"ArrayPredictor state must be 'carry' or 'initial', got {state!r}")
+        self.state_mode = state
         hp = cfg.hp if hp is None else hp
         if not 1 <= hp <= cfg.hp:
             raise ConfigError(f"ArrayPredictor hp must lie in 1..{cfg.hp} (the array's levels), got {hp}")
@@ -216,7 +222,7 @@ class ArrayPredictor(_HistoryPredictor):
         self._last_eval: tuple[Tensor, Any] | None = None  # (forces, state after) of the last plain predict
 
     def observe(self, measurement: Measurement, last_force: Tensor) -> None:
-        if self.pose_hist is None:
+        if self.pose_hist is None or self.state_mode == "initial":
             self._push(measurement, last_force)
             self.state = self.array.initial_state((self.pose_hist.shape[0],))
             return

@@ -54,6 +54,22 @@ def tracking_error(runs: dict[str, ClosedLoopResult], title: str, window=None):
     return fig
 
 
+def error_log(runs: dict[str, ClosedLoopResult], title: str, window=None, floor: float = 1e-9):
+    """Position error ‖R − Y‖ over x, y, z against time on a log scale, one line per controller (the
+    scale that separates controllers whose errors differ by orders of magnitude); ``window`` shades a
+    disturbance, errors below ``floor`` m are drawn at it."""
+    fig, ax = plt.subplots(figsize=(7.5, 3.8))
+    for name, res in runs.items():
+        err = res.error[0, :, :3].norm(dim=-1).clamp(min=floor).numpy()
+        ax.semilogy(res.t.numpy(), err, lw=1.0, label=name + (" (diverged)" if res.failure else ""))
+    if window is not None:
+        ax.axvspan(*window, color="orange", alpha=0.15)
+    ax.set(xlabel="t (s)", ylabel="‖e‖ over x, y, z (m)", title=title)
+    ax.grid(True, which="major", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    return fig
+
+
 def disturbance_figure(result: ClosedLoopResult, name: str, window):
     """(a) tracking error and (b) all six forces of one controller under the disturbance (Fig. 13)."""
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7.5, 5.6), sharex=True)

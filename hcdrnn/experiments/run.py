@@ -250,17 +250,22 @@ def _figures(by_exp: dict[str, dict], out: Path) -> str:
         title = CLOSED_LOOP[exp].title
         save_figure(figures.path_3d(subset, f"Tracking the {title}"), out / f"fig{n3d}_{exp}_path.png")
         save_figure(figures.force_link(subset, f"Force on link 1, {title}"), out / f"fig{nforce}_{exp}_force1.png")
-        lines += [f"![Figure {n3d}](fig{n3d}_{exp}_path.png)", f"![Figure {nforce}](fig{nforce}_{exp}_force1.png)"]
+        save_figure(figures.error_log(subset, f"Tracking error, {title}"), out / f"{exp}_error_log.png")
+        lines += [f"![Figure {n3d}](fig{n3d}_{exp}_path.png)", f"![error, log scale]({exp}_error_log.png)",
+                  f"![Figure {nforce}](fig{nforce}_{exp}_force1.png)"]
     if "disturbance" in by_exp:
         pulse = tracking.EXPERIMENTS["disturbance"].disturbances[0]
         window = (pulse.start, pulse.end)
         subset = {k: v for k, v in by_exp["disturbance"].items() if k in FIGURE_CONTROLLERS}
         save_figure(figures.tracking_error(subset, "Disturbance rejection: 0.4 N on link 2, 1.0–1.4 s", window),
                     out / "fig12_disturbance.png")
+        save_figure(figures.error_log(subset, "Tracking error, 0.4 N on link 2, 1.0–1.4 s", window),
+                    out / "disturbance_error_log.png")
         main = by_exp["disturbance"].get("HCDRNN-NMPC") or next(iter(by_exp["disturbance"].values()))
         name = "HCDRNN-NMPC" if "HCDRNN-NMPC" in by_exp["disturbance"] else next(iter(by_exp["disturbance"]))
         save_figure(figures.disturbance_figure(main, name, window), out / "fig13_disturbance_detail.png")
-        lines += ["![Figure 12](fig12_disturbance.png)", "![Figure 13](fig13_disturbance_detail.png)"]
+        lines += ["![Figure 12](fig12_disturbance.png)", "![error, log scale](disturbance_error_log.png)",
+                  "![Figure 13](fig13_disturbance_detail.png)"]
     return "\n\n".join(lines) + "\n"
 
 

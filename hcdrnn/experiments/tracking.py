@@ -77,6 +77,8 @@ PREHISTORY_SAMPLES = 20
 # Reference samples past a path's end that every controller sees: the path's formula continued [J]
 PATH_PREVIEW = 10
 START_TRANSIENT = 0.2  # s: the metrics give the IAE before and after it apart
+ARRAY_STATE = "carry"  # the arrays' recurrent state in the NMPCs [J]
+DISTURBANCE_GAIN = 0.0  # κ of the NMPCs' offset-free disturbance estimate; 0: off [J]
 STEP_REFERENCE_SMOOTHING = 0.9  # α of the reference trajectory in the step_smoothed ablation [J]
 PLANT_SUBSTEPS = 1  # RK4 steps per sample of the simulated plant [J]
 ORACLE_SUBSTEPS = PLANT_SUBSTEPS  # and inside the oracle's predictor: it predicts the plant exactly
@@ -160,11 +162,15 @@ class NMPCSetup:
     ``horizons`` maps controller names to ``(H_p, H_u)``, overriding :data:`LEARNED_HORIZONS` and
     :data:`ORACLE_HORIZONS` (an array's H_p cannot exceed the levels it was trained for);
     ``prehistory`` is the number of the path's past samples the predictors start from (0: the plant
-    at rest before t = 0).
+    at rest before t = 0); ``array_state`` and the disturbance estimate are those of
+    :class:`~hcdrnn.control.ArrayPredictor` and :class:`~hcdrnn.control.NMPCController`.
     """
 
     horizons: dict[str, tuple[int, int]] = field(default_factory=dict)
     prehistory: int = PREHISTORY_SAMPLES
+    array_state: str = ARRAY_STATE  # ArrayPredictor(state=…): "carry" or "initial"
+    disturbance_gain: float = DISTURBANCE_GAIN  # κ of the offset-free estimate (0: off)
+    disturbance_profile: str = "integrating"
 
     def __post_init__(self) -> None:
         for name, hz in self.horizons.items():
@@ -214,7 +220,8 @@ def controller_factories(plant: StewartParams, models: dict[str, torch.nn.Module
             problem = NMPCProblem(model, hp=hp, hu=hu, solver=solver, iterations=iterations, fixed_forces=fixed.pop())
             smoothing = [e.reference_smoothing for e in rows]  # one per batch row
             past = prehistory(rows, plant, dt, setup.prehistory) if setup.prehistory and not oracle else None
-            return NMPCController(problem, initial_force=u0, reference_smoothing=smoothing, prehistory=past)
+            return NMPCController(problem, initial_force=u0, reference_smoothing=smoothing, prehistory=past,
+                                  disturbance_gain=setup.disturbance_gain, disturbance_profile=setup.disturbance_profile)
         make.nmpc = True
         return make
 
@@ -223,10 +230,11 @@ def controller_factories(plant: StewartParams, models: dict[str, torch.nn.Module
               "hcdrnn_paper": "HCDRNN-NMPC (literal model)"}
     for name, label in labels.items():
         if name in models:
-            out[label] = nmpc(label, lambda hp, m=models[name]: ArrayPredictor(m, hp=hp))
+            out[label] = nmpc(label, lambda hp, m=models[name]: ArrayPredictor(m, hp=hp, state=setup.array_state))
     if "hcdrnn" in models:
         label = "HCDRNN-NMPC (paper solver)"
-        out[label] = nmpc(label, lambda hp, m=models["hcdrnn"]: ArrayPredictor(m, hp=hp), solver="paper")
+        out[label] = nmpc(label, lambda hp, m=models["hcdrnn"]: ArrayPredictor(m, hp=hp, state=setup.array_state),
+                          solver="paper")
     if dataset is not None:  # fitted on first use only, then shared by every run
         train = functools.cache(lambda: [(torch.as_tensor(r.pose), torch.as_tensor(r.forces))
                                          for r in dataset.split("train")])
