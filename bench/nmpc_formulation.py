@@ -4,7 +4,7 @@ Runs the chosen NMPCs of :func:`hcdrnn.experiments.tracking.controller_factories
 ``(H_p, H_u)`` on one or more experiments (batched, one process) and prints one row per controller,
 horizon and experiment: IAE over x, y, z (whole run, before and after ``START_TRANSIENT``), the force
 effort (mean Σ|ΔF| per sample), the largest force step and the share of force steps that change sign,
-and whether the run left the workspace.
+the mean solve time per step (ms, the experiments batched), and whether the run left the workspace.
 
 The horizons are chosen on the ``tuning`` paths, which are none of the paper's experiments (the
 two-frequency family of eq. 28 at ω₁ = 2.5, ω₂ = 1.5 rad/s, 2.5 s; and ``tuning_steps``, three
@@ -76,17 +76,21 @@ def study(controllers, experiments, grid, prehistory, preview, checkpoints="chec
     dataset = load_dataset(Path(data))
     rows = []
     for hp, hu in grid:
-        options = tracking.NMPCSetup(horizons={c: (hp, hu) for c in controllers}, prehistory=prehistory, **setup)
+        horizons = {} if hp is None else {c: (hp, hu) for c in controllers}
+        options = tracking.NMPCSetup(horizons=horizons, prehistory=prehistory, **setup)
         makes = tracking.controller_factories(plant, models, dataset, setup=options)
         results = tracking.run_experiments(experiments, {c: makes[c] for c in controllers}, plant, preview=preview)
         for c, runs in results.items():
             for e, r in zip(experiments, runs):
                 m = tracking.metrics(r)
-                rows.append({"controller": c, "H_p": hp, "H_u": hu, "experiment": e.name,
+                problem = getattr(makes[c](r.forces[0, :1], e), "problem", None)  # the horizons it ran with
+                rows.append({"controller": c, "H_p": getattr(problem, "hp", "–"), "H_u": getattr(problem, "hu", "–"),
+                             "experiment": e.name,
                              "IAE": m["IAE xyz"] if not r.failure else math.nan,
                              "IAE start": m[f"IAE xyz t < {tracking.START_TRANSIENT} s"],
                              "IAE steady": m[f"IAE xyz t >= {tracking.START_TRANSIENT} s"],
-                             **force_stats(r.forces[0].numpy()), "fallbacks": m["fallbacks"],
+                             **force_stats(r.forces[0].numpy()), "solve ms": m["solve mean (ms)"],
+                             "fallbacks": m["fallbacks"],
                              "violations": m["force violations"], "failure": r.failure or ""})
     return rows
 
@@ -96,7 +100,7 @@ def main(argv=None) -> int:
     p.add_argument("--controllers", nargs="+", default=["Oracle NMPC (true plant)", "Linear MPC (ARX)", "HCDRNN-NMPC"])
     p.add_argument("--experiments", nargs="+", default=["tuning"],
                    help=f"tuning, tuning_steps, tuning_disturbance or any of {list(tracking.EXPERIMENTS)}")
-    p.add_argument("--hp", nargs="+", type=int, default=[10])
+    p.add_argument("--hp", nargs="+", type=int, default=None, help="H_p grid (default: each NMPC's own horizons)")
     p.add_argument("--hu", nargs="+", type=int, default=[2, 5, 10])
     p.add_argument("--prehistory", type=int, default=tracking.PREHISTORY_SAMPLES)
     p.add_argument("--preview", type=int, default=tracking.PATH_PREVIEW)
@@ -109,12 +113,12 @@ def main(argv=None) -> int:
     unknown = [e for e in args.experiments if e not in known]
     if unknown:
         p.error(f"unknown experiment(s) {unknown}; choose from {list(known)}")
-    grid = [(hp, hu) for hp in args.hp for hu in args.hu if hu <= hp]
+    grid = [(None, None)] if args.hp is None else [(hp, hu) for hp in args.hp for hu in args.hu if hu <= hp]
     rows = study(args.controllers, [known[e] for e in args.experiments], grid, args.prehistory, args.preview,
                  array_state=args.array_state, disturbance_gain=args.disturbance_gain,
                  disturbance_profile=args.disturbance_profile)
     cols = ["controller", "H_p", "H_u", "experiment", "IAE", "IAE start", "IAE steady", "effort", "max |dF|",
-            "sign flips", "fallbacks", "violations", "failure"]
+            "sign flips", "solve ms", "fallbacks", "violations", "failure"]
     print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))
     for r in rows:
         cells = [f"{r[c]:.3g}" if isinstance(r[c], float) else str(r[c]) for c in cols]

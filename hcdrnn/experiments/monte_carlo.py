@@ -313,6 +313,14 @@ def _full_path(name: str):
     return EXPERIMENTS[name].path(DT)
 
 
+@functools.cache
+def _previewed_path(name: str):
+    """The path with its formula continued ``PATH_PREVIEW`` samples past its end (the experiments' rule)."""
+    from hcdrnn.experiments.tracking import EXPERIMENTS, PATH_PREVIEW
+
+    return EXPERIMENTS[name].sample(DT, after=PATH_PREVIEW)
+
+
 def reference_path(study_path: str, duration: float | None):
     """The study's reference: the first ``duration`` s of the path (all of it for None)."""
     from hcdrnn.plant.trajectories import Trajectory
@@ -379,9 +387,10 @@ def run_chunk(payload: dict[str, Any]) -> dict[str, Any]:
         noise_rate[b] = s.noise_rate * torch.randn(n, 6, generator=g, dtype=torch.float64)
     ctrl = make(u0, exp)  # the experiment carries the NMPCs' reference smoothing and fixed forces
     config = ClosedLoopConfig(dt=DT, substeps=PLANT_SUBSTEPS)  # as the main experiments
-    result = run_closed_loop(plants, ctrl, ref, config, initial_pose=q0.expand(batch, 6),
+    longer = _previewed_path(payload["path"])  # the controllers see the formula past the scored end
+    result = run_closed_loop(plants, ctrl, longer, config, initial_pose=q0.expand(batch, 6),
                              initial_rate=qd0.expand(batch, 6), batch=batch, mask_failures=True,
-                             row_disturbances=pulses, noise=(noise_pose, noise_rate))
+                             row_disturbances=pulses, noise=(noise_pose, noise_rate), steps=n)
     err = result.error[..., :3].abs()  # (B, N, 3), NaN after a failure
     valid = result.valid
     count = valid.sum(1).clamp(min=1).to(err.dtype)

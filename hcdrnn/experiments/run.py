@@ -200,9 +200,18 @@ def _setup() -> str:
     return "\n".join([
         "How these runs were set up (judgement calls, all configurable; docs/results.md gives the evidence):",
         "",
-        f"- Learned-model NMPCs plan over H_p = 10 on the arrays `checkpoints/<name>{CONTROL_SUFFIX}` (all six pose "
-        f"lags per network) and on the ARX and TS fuzzy models (H_p = {tracking.HISTORY_MODEL_HP}); the oracle over "
-        "H_p = 3 with the true dynamics.",
+        f"- Learned-model NMPCs plan over (H_p, H_u) = {tracking.LEARNED_HORIZONS} on the arrays "
+        f"`checkpoints/<name>{CONTROL_SUFFIX}` (all six pose lags per network) and on the ARX and TS fuzzy models; "
+        f"the oracle over (H_p, H_u) = {tracking.ORACLE_HORIZONS} with the true dynamics "
+        "(docs/nmpc-formulation.md: the horizon study, `bench/nmpc_formulation.py`).",
+        f"- The NMPCs' predictors start from {tracking.PREHISTORY_SAMPLES} samples of the path's own past (poses and "
+        "inverse-dynamics forces; at rest before the step path), not from a plant at rest; the arrays predict "
+        f"with their recurrent state {'carried' if tracking.ARRAY_STATE == 'carry' else 'reset to the initial state every step'}. "
+        f"The IAE is also given before and after t = {tracking.START_TRANSIENT} s (the start-up).",
+        f"- End of a path: every controller sees the path's own formula continued past its end ({tracking.PATH_PREVIEW} "
+        "samples); the run and its score stop at the end.",
+        "- Offset-free disturbance estimate of the NMPCs: "
+        + (f"on, κ = {tracking.DISTURBANCE_GAIN}." if tracking.DISTURBANCE_GAIN > 0 else "off."),
         f"- Gauss–Newton NMPCs run {tracking.NMPC_ITERATIONS} iteration per sample from the shifted previous plan "
         "(the real-time iteration); the paper solver is eq. (19) with K = 1, η = 0.01.",
         "- Every NMPC tracks the paths as given, the raw steps of (29) included. Ablation `step_smoothed` "

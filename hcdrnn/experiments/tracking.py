@@ -15,17 +15,21 @@ Judgement calls (REPORT.md and docs/results.md repeat them):
   arrays' state warmed along them (:func:`prehistory`), instead of assuming the plant at rest while
   it starts on the path at 0.6 m/s per axis. The metrics give the IAE before and after
   ``START_TRANSIENT = 0.2`` s apart.
+* The arrays predict from their initial recurrent state at every step (``ARRAY_STATE``): a state
+  carried along the closed loop makes the DRNN-family NMPCs chatter (docs/nmpc-formulation.md).
 * **End-of-path rule**, one for every controller: past a path's end the reference continues the
   path's own formula (``PATH_PREVIEW = 10`` samples, the longest H_p); the run and its scoring stop
   at the end. (Repeating the last sample made the H_p = 10 NMPCs brake in the last 0.1 s.)
-* The NMPCs on the ARX and TS fuzzy models plan over ``HISTORY_MODEL_HP = 10`` samples.
+* Horizons ``LEARNED_HORIZONS = (10, 5)`` for the NMPCs on learned models and ``ORACLE_HORIZONS =
+  (10, 10)`` for the oracle, from a measured study on tuning paths that are none of the experiments
+  (``bench/nmpc_formulation.py``).
 * Every NMPC with the Gauss–Newton solver runs ``NMPC_ITERATIONS = 1`` iteration per sample from the
   shifted previous plan (the real-time iteration scheme); more iterations change the IAE on path (27)
   by less than 0.1% (docs/results.md) and cost time.
 * Every NMPC tracks the paths as given (the raw steps of (29) included), as the paper does. The
   opt-in ablation ``step_smoothed`` has them track the reference trajectory
   ``r(t+k) = w(t+k) − α^k (w(t) − y(t))``, ``α = STEP_REFERENCE_SMOOTHING = 0.9``
-  (:class:`~hcdrnn.control.NMPCController`), which the oracle's H_p = 3 needs on the step path; the
+  (:class:`~hcdrnn.control.NMPCController`), which an oracle at H_p = 3 needs on the step path; the
   error is always measured against the raw steps.
 * The plant is integrated with ``PLANT_SUBSTEPS = 1`` RK4 step per sample (zero-order-hold forces),
   half the cost of the harness default of 2: over 0.3 s of path (27) in open loop it differs from 8
@@ -63,22 +67,32 @@ from hcdrnn.plant.params import StewartParams
 from hcdrnn.plant.trajectories import HOME_POSE, POSE_NAMES, Trajectory, paper_sinusoid, paper_step, paper_two_frequency
 
 
-# Prediction horizon of the NMPCs on the ARX and TS fuzzy models [J]: with the paper's H_p = 3 the
-# ARX-based NMPC leaves the workspace on path (27) within ~1 s; with H_p = 10 it tracks (docs/results.md).
-# The arrays use the H_p they were trained for; the oracle keeps H_p = 3 (it tracks, and is costly).
+# (H_p, H_u) of the NMPCs, from the horizon study on the tuning paths (bench/nmpc_formulation.py,
+# docs/nmpc-formulation.md) [J]. Learned models (arrays, ARX, TS fuzzy): H_p < 10 leaves the workspace
+# (H_p = 3) or errs 20× more (H_p = 5) on the tuning steps; at H_p = 10 the smooth-path IAE at
+# H_u = 5 is within 3 % of its H_u = 10 value (H_u = 2: 2.5–3.5× higher; H_u = 3: +7–13 % for the
+# ARX, TS fuzzy and MLP models), and H_u = 5 errs 32 % less than H_u = 10 on the steps. The oracle is
+# best at H_p = H_u = 10 (1.9e-8 m on the tuning path, against 1.1e-6 at (10, 5) and 5.5e-7 at the
+# former (3, 2)).
 HISTORY_MODEL_HP = 10
+LEARNED_HORIZONS = (HISTORY_MODEL_HP, 5)
+ORACLE_HORIZONS = (10, 10)
 NMPC_ITERATIONS = 1  # Gauss–Newton iterations per sample: the real-time iteration [J]
-# (H_p, H_u) of the NMPCs on learned models and of the oracle [J]
-LEARNED_HORIZONS = (HISTORY_MODEL_HP, 2)
-ORACLE_HORIZONS = (3, 2)
 # Samples of the path's own past (poses, and inverse-dynamics forces along it) that the NMPCs'
 # predictors start from, the recurrent arrays' state warmed along them [J]; 0: the plant at rest
 PREHISTORY_SAMPLES = 20
 # Reference samples past a path's end that every controller sees: the path's formula continued [J]
 PATH_PREVIEW = 10
 START_TRANSIENT = 0.2  # s: the metrics give the IAE before and after it apart
-ARRAY_STATE = "carry"  # the arrays' recurrent state in the NMPCs [J]
-DISTURBANCE_GAIN = 0.0  # κ of the NMPCs' offset-free disturbance estimate; 0: off [J]
+# The arrays predict from their initial recurrent state at every step [J]: carried along the closed
+# loop, the DRNN family's state feeds each applied force back into the next prediction and the
+# forces alternate (tuning path, H_p = 10, H_u = 2: HCDRNN effort 4.4 N, 67 % of force steps change
+# sign; from the initial state 0.14 N, 2 %, the IAE 2 % lower; GRU unchanged or better).
+ARRAY_STATE = "initial"
+# κ of the NMPCs' offset-free disturbance estimate (integrating profile) [J]: on the tuning path at
+# (10, 5) κ = 0.3 cuts the IAE 10× (ARX) and 5× (HCDRNN) with 2–3 % of force steps changing sign;
+# κ = 0.5 gains ≤ 8 % more at 7–18 % sign changes; κ = 1 (the plain d(t)) chatters, 64–75 %, 7–8 N.
+DISTURBANCE_GAIN = 0.3
 STEP_REFERENCE_SMOOTHING = 0.9  # α of the reference trajectory in the step_smoothed ablation [J]
 PLANT_SUBSTEPS = 1  # RK4 steps per sample of the simulated plant [J]
 ORACLE_SUBSTEPS = PLANT_SUBSTEPS  # and inside the oracle's predictor: it predicts the plant exactly
