@@ -99,6 +99,18 @@ def test_tables_mark_diverged_runs_instead_of_their_truncated_iae():
     assert "until divergence at 0.19 s" in error_range_table(runs, "sinusoid").loc["bad", "x"]
 
 
+def test_effort_table_is_the_mean_force_step_sum():
+    from hcdrnn.control import ClosedLoopResult, StepInfo
+    from hcdrnn.experiments.tracking import Run, effort_table, metrics
+
+    n = 11
+    pose = torch.zeros(1, n, 6, dtype=torch.float64)
+    forces = 6.0 + 0.5 * (torch.arange(n, dtype=torch.float64) % 2)[None, :, None].expand(1, n, 6)  # ±0.5 N steps
+    r = ClosedLoopResult(torch.arange(n) * 0.01, pose, pose, pose, forces, forces, 0, [StepInfo() for _ in range(n)])
+    table = effort_table([Run("sinusoid", "alternating", r, metrics(r))])
+    assert table.loc["alternating", "sinusoid"] == pytest.approx(6 * 0.5)
+
+
 def test_shipped_hcdrnn_control_checkpoint_tracks_the_sinusoid():
     """The learned-model NMPC on the shipped H_p = 10 HCDRNN array follows path (27) for 1 s."""
     from pathlib import Path

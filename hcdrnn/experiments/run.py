@@ -190,6 +190,9 @@ def _tracking_outputs(runs: list[tracking.Run], out: Path) -> str:
     table6["paper IAE"] = [paper.TABLE6.get(_paper_name(c)) for c in table6.index]
     text.append(write_table(out, "table6", table6, "Table 6: IAE (eq. 25, mean |R − Y| over x, y, z, m)",
                             ["The paper does not say on which experiment its single IAE per controller was measured."]))
+    text.append(write_table(out, "table6_effort", tracking.effort_table(runs),
+                            "Control effort (mean Σ|ΔF| over the six legs per sample, N)",
+                            ["Beside Table 6: an NMPC that chatters shows here, not in the IAE."]))
     text.append(_differences(runs))
     text.append(_figures(by_exp, out))
     return "\n".join(text)
@@ -237,10 +240,12 @@ def _differences(runs: list[tracking.Run]) -> str:
                   + ", ".join(f"{c} {m:.2e}" for m, c in learned) + "."]
     oracle, hcdrnn = sin.get("Oracle NMPC (true plant)"), sin.get("HCDRNN-NMPC")
     if oracle is not None and hcdrnn is not None:
-        lines += ["", f"The paper's HCDRNN-NMPC IAE (2.9e-8 m) is {hcdrnn / 2.9e-8:.3g}× below the HCDRNN-NMPC "
-                      f"measured here and {oracle / 2.9e-8:.3g}× below the NMPC that knows the true plant "
-                      "(the oracle), which no learned model can beat on the same plant and sampling: the paper's "
-                      "figure is not reproducible here (NOTES.md §7)."]
+        lines += ["", f"The NMPC that knows the true plant (the oracle, (H_p, H_u) = {tracking.ORACLE_HORIZONS}) "
+                      f"reaches {oracle:.2e} m on path (27), {oracle / 2.9e-8:.3g}× the paper's HCDRNN-NMPC IAE "
+                      f"(2.9e-8 m); the HCDRNN-NMPC measured here reaches {hcdrnn:.2e} m, {hcdrnn / oracle:.3g}× the "
+                      "oracle and " f"{hcdrnn / 2.9e-8:.3g}× the paper's. No learned model can beat the oracle on the "
+                      "same plant and sampling, so the paper's figure needs a model about as good as the true plant "
+                      "(docs/nmpc-formulation.md)."]
     return "\n".join(lines) + "\n"
 
 

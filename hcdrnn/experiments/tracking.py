@@ -364,6 +364,16 @@ def error_range_table(runs: list[Run], experiment: str) -> pd.DataFrame:
     return pd.DataFrame.from_dict(rows, orient="index").rename_axis("controller")
 
 
+def effort_table(runs: list[Run]) -> pd.DataFrame:
+    """Control effort (mean Σ|ΔF| over the legs per sample, N) of every controller on every experiment;
+    a run that left the workspace shows when."""
+    def cell(r: Run):
+        return f"diverged at {float(r.result.t[-1]):.2f} s" if r.result.failure else r.metrics["effort |dF| (N)"]
+
+    df = pd.DataFrame([{"controller": r.controller, "experiment": r.experiment, "effort": cell(r)} for r in runs])
+    return df.pivot(index="controller", columns="experiment", values="effort")
+
+
 def iae_table(runs: list[Run]) -> pd.DataFrame:
     """Table 6: IAE over x, y, z (m) of every controller on every experiment; a run that left the
     workspace shows when, not an IAE over its truncated record."""
