@@ -48,7 +48,8 @@ def tuning_steps(dt: float = 0.01, *, t0: float = 0.0, duration: float = 2.0) ->
 
 TUNING_STEPS = tracking.Experiment("tuning_steps", "steps from home at rest (tuning only)", tuning_steps,
                                    start_on_path=False)
-ARRAYS = {"HCDRNN-NMPC": "hcdrnn", "DRNN-NMPC": "drnn", "MLP-NMPC": "mlp", "GRU-NMPC": "gru"}
+ARRAYS = {"HCDRNN-NMPC": "hcdrnn", "HCDRNN-NMPC (paper solver)": "hcdrnn", "DRNN-NMPC": "drnn", "MLP-NMPC": "mlp",
+          "GRU-NMPC": "gru"}
 
 
 def force_stats(forces: np.ndarray) -> dict[str, float]:
@@ -68,7 +69,7 @@ def study(controllers, experiments, grid, prehistory, preview, checkpoints="chec
     from hcdrnn.data.dataset import load_dataset
 
     plant = default_params()
-    needed = [ARRAYS[c] for c in controllers if c in ARRAYS]
+    needed = sorted({ARRAYS[c] for c in controllers if c in ARRAYS})
     zoo, missing = prediction.load_zoo(checkpoints, [f"{n}_hp10" for n in needed])
     if missing:
         raise SystemExit(f"missing checkpoints {missing}")
@@ -79,6 +80,9 @@ def study(controllers, experiments, grid, prehistory, preview, checkpoints="chec
         horizons = {} if hp is None else {c: (hp, hu) for c in controllers}
         options = tracking.NMPCSetup(horizons=horizons, prehistory=prehistory, **setup)
         makes = tracking.controller_factories(plant, models, dataset, setup=options)
+        unknown = sorted(set(controllers) - set(makes))
+        if unknown:
+            raise SystemExit(f"unknown controller(s) {unknown}; available: {list(makes)}")
         results = tracking.run_experiments(experiments, {c: makes[c] for c in controllers}, plant, preview=preview)
         for c, runs in results.items():
             for e, r in zip(experiments, runs):

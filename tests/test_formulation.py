@@ -308,3 +308,18 @@ def test_nmpc_controller_primes_its_predictor_at_the_first_step_of_every_run():
                   ReferenceWindow(ref, ref, ref))
         torch.testing.assert_close(pred.pose_hist, torch.stack([y[9:11], y[10:12]]))
         torch.testing.assert_close(pred.force_hist, torch.stack([u[8:10], u[9:11]]))
+
+
+def test_study_force_statistics():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from nmpc_formulation import force_stats
+
+    f = np.zeros((5, 6))
+    f[:, 0] = [0.0, 1.0, 0.0, 1.0, 3.0]  # steps +1, −1, +1, +2: two of three consecutive pairs reverse
+    stats = force_stats(f)
+    assert stats["effort"] == pytest.approx(5 / 4)
+    assert stats["max |dF|"] == 2.0
+    assert stats["sign flips"] == pytest.approx(2 / 18)  # zero steps on legs 2–6 never count as a reversal
