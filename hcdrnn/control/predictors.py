@@ -169,8 +169,8 @@ class ArrayPredictor(_HistoryPredictor):
     pre-history. ``hp`` below the array's own horizon uses its first ``hp`` levels (the last planned
     force held for the deeper ones, whose outputs are dropped). ``state="initial"`` predicts from the
     initial state at every step instead (the array as a stateless model of its input window): the
-    recurrent state then cannot feed the applied forces back into the next prediction. A batch row whose state turns non-finite
-    (e.g. after an absurd measurement) is reset to the initial state.
+    recurrent state then cannot feed the applied forces back into the next prediction. A batch row
+    whose state turns non-finite (e.g. after an absurd measurement) is reset to the initial state.
 
     **Precision.** The array is evaluated in ``dtype`` (default float64) on a copy when its own dtype
     differs; the caller's array is never changed. In float32 a pose near 2.5 m resolves only 0.24 µm,
@@ -198,7 +198,9 @@ class ArrayPredictor(_HistoryPredictor):
     def _levels(self, forces: Tensor) -> Tensor:
         """``(..., H_p, 6)`` forces padded to the array's own horizon (the last one held)."""
         extra = self.array.config.hp - forces.shape[-2]
-        return forces if extra == 0 else torch.cat([forces, forces[..., -1:, :].expand(*forces.shape[:-2], extra, 6)], -2)
+        if extra == 0:
+            return forces
+        return torch.cat([forces, forces[..., -1:, :].expand(*forces.shape[:-2], extra, 6)], -2)
 
     def prime(self, poses: Tensor, forces: Tensor) -> None:
         """As :meth:`_HistoryPredictor.prime`; the recurrent state is warmed along the pre-history: the

@@ -11,15 +11,18 @@ Judgement calls (REPORT.md and docs/results.md repeat them):
 * The NMPCs start from ``u(−1)`` = the inverse-dynamics forces at the initial state, so the
   rate limit does not let a hovering platform fall at the first sample.
 * The NMPCs' predictors start from ``PREHISTORY_SAMPLES = 20`` samples of the path's own past
-  (poses, and the inverse-dynamics forces along it; at rest for the step path), the recurrent
-  arrays' state warmed along them (:func:`prehistory`), instead of assuming the plant at rest while
+  (poses, and the inverse-dynamics forces along it; at rest for the step path; :func:`prehistory`;
+  an array with a carried state warms it along them), instead of assuming the plant at rest while
   it starts on the path at 0.6 m/s per axis. The metrics give the IAE before and after
   ``START_TRANSIENT = 0.2`` s apart.
 * The arrays predict from their initial recurrent state at every step (``ARRAY_STATE``): a state
   carried along the closed loop makes the DRNN-family NMPCs chatter (docs/nmpc-formulation.md).
+* The NMPCs carry an offset-free disturbance estimate over the horizon (``DISTURBANCE_GAIN = 0.3``,
+  integrating profile; :class:`~hcdrnn.control.NMPCController`): the learned models' bias on a path
+  is otherwise their largest error.
 * **End-of-path rule**, one for every controller: past a path's end the reference continues the
   path's own formula (``PATH_PREVIEW = 10`` samples, the longest H_p); the run and its scoring stop
-  at the end. (Repeating the last sample made the H_p = 10 NMPCs brake in the last 0.1 s.)
+  at the end (a repeated last sample would make the H_p = 10 NMPCs brake in the last 0.1 s).
 * Horizons ``LEARNED_HORIZONS = (10, 5)`` for the NMPCs on learned models and ``ORACLE_HORIZONS =
   (10, 10)`` for the oracle, from a measured study on tuning paths that are none of the experiments
   (``bench/nmpc_formulation.py``).
