@@ -56,7 +56,7 @@ def test_closed_loop_stage_writes_tables_and_figures(workspace):
     metrics = pd.read_csv(out / "closed_loop_metrics.csv")
     assert (metrics["force violations"] == 0).all()
     for fig in ("fig6_sinusoid_path.png", "fig7_sinusoid_force1.png", "fig12_disturbance.png",
-                "fig13_disturbance_detail.png"):
+                "fig13_disturbance_detail.png", "sinusoid_error_log.png", "disturbance_error_log.png"):
         assert (out / fig).stat().st_size > 10_000
 
 
@@ -97,6 +97,18 @@ def test_tables_mark_diverged_runs_instead_of_their_truncated_iae():
     assert table.loc["ok", "sinusoid"] == pytest.approx(1e-3)
     assert table.loc["bad", "sinusoid"] == "diverged at 0.19 s"
     assert "until divergence at 0.19 s" in error_range_table(runs, "sinusoid").loc["bad", "x"]
+
+
+def test_effort_table_is_the_mean_force_step_sum():
+    from hcdrnn.control import ClosedLoopResult, StepInfo
+    from hcdrnn.experiments.tracking import Run, effort_table, metrics
+
+    n = 11
+    pose = torch.zeros(1, n, 6, dtype=torch.float64)
+    forces = 6.0 + 0.5 * (torch.arange(n, dtype=torch.float64) % 2)[None, :, None].expand(1, n, 6)  # ±0.5 N steps
+    r = ClosedLoopResult(torch.arange(n) * 0.01, pose, pose, pose, forces, forces, 0, [StepInfo() for _ in range(n)])
+    table = effort_table([Run("sinusoid", "alternating", r, metrics(r))])
+    assert table.loc["alternating", "sinusoid"] == pytest.approx(6 * 0.5)
 
 
 def test_shipped_hcdrnn_control_checkpoint_tracks_the_sinusoid():

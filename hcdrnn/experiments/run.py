@@ -190,6 +190,9 @@ def _tracking_outputs(runs: list[tracking.Run], out: Path) -> str:
     table6["paper IAE"] = [paper.TABLE6.get(_paper_name(c)) for c in table6.index]
     text.append(write_table(out, "table6", table6, "Table 6: IAE (eq. 25, mean |R − Y| over x, y, z, m)",
                             ["The paper does not say on which experiment its single IAE per controller was measured."]))
+    text.append(write_table(out, "table6_effort", tracking.effort_table(runs),
+                            "Control effort (mean Σ|ΔF| over the six legs per sample, N)",
+                            ["Beside Table 6: an NMPC that chatters shows here, not in the IAE."]))
     text.append(_differences(runs))
     text.append(_figures(by_exp, out))
     return "\n".join(text)
@@ -200,9 +203,18 @@ def _setup() -> str:
     return "\n".join([
         "How these runs were set up (judgement calls, all configurable; docs/results.md gives the evidence):",
         "",
-        f"- Learned-model NMPCs plan over H_p = 10 on the arrays `checkpoints/<name>{CONTROL_SUFFIX}` (all six pose "
-        f"lags per network) and on the ARX and TS fuzzy models (H_p = {tracking.HISTORY_MODEL_HP}); the oracle over "
-        "H_p = 3 with the true dynamics.",
+        f"- Learned-model NMPCs plan over (H_p, H_u) = {tracking.LEARNED_HORIZONS} on the arrays "
+        f"`checkpoints/<name>{CONTROL_SUFFIX}` (all six pose lags per network) and on the ARX and TS fuzzy models; "
+        f"the oracle over (H_p, H_u) = {tracking.ORACLE_HORIZONS} with the true dynamics "
+        "(docs/nmpc-formulation.md: the horizon study, `bench/nmpc_formulation.py`).",
+        f"- The NMPCs' predictors start from {tracking.PREHISTORY_SAMPLES} samples of the path's own past (poses and "
+        "inverse-dynamics forces; at rest before the step path), not from a plant at rest; the arrays predict "
+        f"with their recurrent state {'carried' if tracking.ARRAY_STATE == 'carry' else 'reset to the initial state every step'}. "
+        f"The IAE is also given before and after t = {tracking.START_TRANSIENT} s (the start-up).",
+        f"- End of a path: every controller sees the path's own formula continued past its end ({tracking.PATH_PREVIEW} "
+        "samples); the run and its score stop at the end.",
+        "- Offset-free disturbance estimate of the NMPCs: "
+        + (f"on, κ = {tracking.DISTURBANCE_GAIN}." if tracking.DISTURBANCE_GAIN > 0 else "off."),
         f"- Gauss–Newton NMPCs run {tracking.NMPC_ITERATIONS} iteration per sample from the shifted previous plan "
         "(the real-time iteration); the paper solver is eq. (19) with K = 1, η = 0.01.",
         "- Every NMPC tracks the paths as given, the raw steps of (29) included. Ablation `step_smoothed` "
@@ -228,10 +240,12 @@ def _differences(runs: list[tracking.Run]) -> str:
                   + ", ".join(f"{c} {m:.2e}" for m, c in learned) + "."]
     oracle, hcdrnn = sin.get("Oracle NMPC (true plant)"), sin.get("HCDRNN-NMPC")
     if oracle is not None and hcdrnn is not None:
-        lines += ["", f"The paper's HCDRNN-NMPC IAE (2.9e-8 m) is {hcdrnn / 2.9e-8:.3g}× below the HCDRNN-NMPC "
-                      f"measured here and {oracle / 2.9e-8:.3g}× below the NMPC that knows the true plant "
-                      "(the oracle), which no learned model can beat on the same plant and sampling: the paper's "
-                      "figure is not reproducible here (NOTES.md §7)."]
+        lines += ["", f"The NMPC that knows the true plant (the oracle, (H_p, H_u) = {tracking.ORACLE_HORIZONS}) "
+                      f"reaches {oracle:.2e} m on path (27), {oracle / 2.9e-8:.3g}× the paper's HCDRNN-NMPC IAE "
+                      f"(2.9e-8 m); the HCDRNN-NMPC measured here reaches {hcdrnn:.2e} m, {hcdrnn / oracle:.3g}× the "
+                      "oracle and " f"{hcdrnn / 2.9e-8:.3g}× the paper's. No learned model can beat the oracle on the "
+                      "same plant and sampling, so the paper's figure needs a model about as good as the true plant "
+                      "(docs/nmpc-formulation.md)."]
     return "\n".join(lines) + "\n"
 
 
@@ -250,17 +264,22 @@ def _figures(by_exp: dict[str, dict], out: Path) -> str:
         title = CLOSED_LOOP[exp].title
         save_figure(figures.path_3d(subset, f"Tracking the {title}"), out / f"fig{n3d}_{exp}_path.png")
         save_figure(figures.force_link(subset, f"Force on link 1, {title}"), out / f"fig{nforce}_{exp}_force1.png")
-        lines += [f"![Figure {n3d}](fig{n3d}_{exp}_path.png)", f"![Figure {nforce}](fig{nforce}_{exp}_force1.png)"]
+        save_figure(figures.error_log(subset, f"Tracking error, {title}"), out / f"{exp}_error_log.png")
+        lines += [f"![Figure {n3d}](fig{n3d}_{exp}_path.png)", f"![error, log scale]({exp}_error_log.png)",
+                  f"![Figure {nforce}](fig{nforce}_{exp}_force1.png)"]
     if "disturbance" in by_exp:
         pulse = tracking.EXPERIMENTS["disturbance"].disturbances[0]
         window = (pulse.start, pulse.end)
         subset = {k: v for k, v in by_exp["disturbance"].items() if k in FIGURE_CONTROLLERS}
         save_figure(figures.tracking_error(subset, "Disturbance rejection: 0.4 N on link 2, 1.0–1.4 s", window),
                     out / "fig12_disturbance.png")
+        save_figure(figures.error_log(subset, "Tracking error, 0.4 N on link 2, 1.0–1.4 s", window),
+                    out / "disturbance_error_log.png")
         main = by_exp["disturbance"].get("HCDRNN-NMPC") or next(iter(by_exp["disturbance"].values()))
         name = "HCDRNN-NMPC" if "HCDRNN-NMPC" in by_exp["disturbance"] else next(iter(by_exp["disturbance"]))
         save_figure(figures.disturbance_figure(main, name, window), out / "fig13_disturbance_detail.png")
-        lines += ["![Figure 12](fig12_disturbance.png)", "![Figure 13](fig13_disturbance_detail.png)"]
+        lines += ["![Figure 12](fig12_disturbance.png)", "![error, log scale](disturbance_error_log.png)",
+                  "![Figure 13](fig13_disturbance_detail.png)"]
     return "\n\n".join(lines) + "\n"
 
 
