@@ -105,8 +105,10 @@ def main(argv: list[str] | None = None) -> int:
         metrics = run_training(config, dataset, out, logdir, resume=resume, progress=not args.no_progress)
     except (HcdrnnError, OSError) as exc:
         return report(exc)
-    best = metrics.get("best_test_mse")
-    print(f"done: {metrics.get('epoch', 0)} epochs, best test MSE {best:.4g}, checkpoints in {out}")
+    val, test = metrics.get("best_val_mse"), metrics.get("best_test_mse")
+    chosen = f"best.pt: epoch {metrics.get('best_epoch')}, selection MSE {val:.4g}"
+    chosen += "" if test is None else f", test MSE {test:.4g}"
+    print(f"done: {metrics.get('epoch', 0)} epochs, {chosen}, checkpoints in {out}")
     return 0
 
 

@@ -626,3 +626,40 @@ def test_mutated_files_load_or_raise_dataset_error(valid_files, fmt, edits, cut)
     total = sum(FUZZ_OUTCOMES[fmt].values())
     if total % 50 == 0:
         print(f"fuzz {fmt}: {total} examples, {dict(FUZZ_OUTCOMES[fmt])}")
+
+
+# ---------------------------------------------------------------------------------------- validation split
+def _named_records(names: list[str]) -> list[TrajectoryRecord]:
+    z = np.zeros((3, 6))
+    return [TrajectoryRecord(n, "train", np.arange(3) * DT, z, z, z, z, z) for n in names]
+
+
+def test_split_validation_is_a_deterministic_partition_by_trajectory():
+    from hcdrnn.data import split_validation
+
+    recs = _named_records([f"excitation_{i:03d}" for i in range(28)])
+    fit, val = split_validation(recs, 0.2, seed=0)
+    assert len(val) == round(0.2 * 28) == 6 and len(fit) == 22
+    assert {r.name for r in fit}.isdisjoint(r.name for r in val)
+    assert sorted(r.name for r in fit + val) == sorted(r.name for r in recs)  # covers all
+    assert [r.name for r in fit] == [r.name for r in recs if r in fit]  # input order kept
+    # the same names in another order give the same sets; another seed gives another draw
+    fit2, val2 = split_validation(recs[::-1], 0.2, seed=0)
+    assert {r.name for r in val2} == {r.name for r in val}
+    assert {r.name for r in split_validation(recs, 0.2, seed=1)[1]} != {r.name for r in val}
+
+
+@pytest.mark.parametrize("n, fraction, expected", [(28, 0.0, 0), (1, 0.5, 0), (2, 0.01, 1), (3, 0.9, 2), (10, 0.25, 2)])
+def test_split_validation_sizes(n, fraction, expected):
+    from hcdrnn.data import split_validation
+
+    fit, val = split_validation(_named_records([f"t{i}" for i in range(n)]), fraction)
+    assert (len(fit), len(val)) == (n - expected, expected)
+
+
+@pytest.mark.parametrize("fraction", [1.0, -0.1, True, "0.2"])
+def test_split_validation_rejects_bad_fractions(fraction):
+    from hcdrnn.data import split_validation
+
+    with pytest.raises(DatasetError, match="validation fraction"):
+        split_validation(_named_records(["a", "b"]), fraction)

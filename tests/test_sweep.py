@@ -28,7 +28,7 @@ seeds = [0, 1]
 [sweep.parameters]
 "model.member_options.hidden" = [2, 3]
 """
-METRICS = ["id", "status", "seed", "epochs", "train_mse", "test_mse", "best_test_mse", "n_params"]
+METRICS = ["id", "status", "seed", "epochs", "train_mse", "val_mse", "test_mse", "best_val_mse", "best_test_mse", "n_params"]
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +62,7 @@ def test_local_sweep_writes_trials_and_ranked_summary(local_sweep):
     summary = pd.read_csv(out / "summary.csv", index_col="rank")
     assert sorted(summary["id"]) == ["hidden=2_seed0", "hidden=2_seed1", "hidden=3_seed0", "hidden=3_seed1"]
     assert (summary["status"] == "done").all()
-    assert summary["test_mse"].is_monotonic_increasing  # ranked by test MSE
+    assert summary["val_mse"].is_monotonic_increasing  # ranked by validation MSE, never test
     assert "| rank | id | status |" in (out / "summary.md").read_text()
     for tid in summary["id"]:
         trial = out / "trials" / tid

@@ -258,3 +258,43 @@ def test_resume_equals_uninterrupted_online(data_file, tmp_path):
     assert a["config"]["train"]["streams"] == b["config"]["train"]["streams"] == 1
     for k in a["state_dict"]:
         assert torch.equal(a["state_dict"][k], b["state_dict"][k]), k
+
+
+def test_selection_and_early_stopping_use_validation_only(dataset, tmp_path):
+    # 3 training trajectories: one is held out for validation, the other two are fitted; best.pt is the
+    # epoch of the lowest validation MSE, whatever the test MSE does
+    from hcdrnn.data import split_validation
+    from hcdrnn.models import build_model
+    from hcdrnn.train import run_training
+
+    cfg = resolve_config("predictor_array", {"model": {"hp": 2, "member": "mlp"},
+                                             "train": {"lr": 0.05, "validation": 0.3}}, {"epochs": 5})
+    out = tmp_path / "run"
+    m = run_training(cfg, dataset, out, progress=False)
+    hist = load_checkpoint(out / "last.pt")["metrics"]["history"]
+    vals = [h["val_mse"] for h in hist]
+    assert all(v is not None for v in vals)
+    best = load_checkpoint(out / "best.pt")
+    assert best["epoch"] == m["best_epoch"] == 1 + vals.index(min(vals))
+    assert best["metrics"]["best_val_mse"] == min(vals)
+    assert best["metrics"]["best_test_mse"] == hist[best["epoch"] - 1]["test_mse"]
+    # only the fitted trajectories set the normalisation
+    fit, val = split_validation(dataset.split("train"), 0.3)
+    assert len(fit) == 2 and len(val) == 1
+    ref = build_model("predictor_array", **cfg["model"])
+    ref.fit_normalization([(torch.as_tensor(r.pose, dtype=torch.float32), torch.as_tensor(r.forces, dtype=torch.float32))
+                           for r in fit])
+    assert torch.equal(best["state_dict"]["pose_scale"], ref.pose_scale)
+    # patience: the run stops `patience` epochs after its last best epoch
+    cfg["train"].update(patience=1, epochs=50)
+    m = run_training(cfg, dataset, tmp_path / "stopped", progress=False)
+    hist = load_checkpoint(tmp_path / "stopped" / "last.pt")["metrics"]["history"]
+    assert m["epoch"] == m["best_epoch"] + 1 < 50
+    assert hist[-1]["val_mse"] >= m["best_val_mse"]
+
+
+def test_validation_and_patience_validated():
+    with pytest.raises(HcdrnnError, match="validation"):
+        resolve_config("predictor_array", {"model": {}, "train": {"validation": 1.0}})
+    with pytest.raises(HcdrnnError, match="patience"):
+        resolve_config("predictor_array", {"model": {}, "train": {"patience": -1}})

@@ -1,6 +1,13 @@
 """Datasets: generation from the plant, and the HDF5/CSV file formats."""
 
-from hcdrnn.data.dataset import FORMAT_VERSION, Dataset, TrajectoryRecord, load_dataset, save_dataset
+from hcdrnn.data.dataset import (
+    FORMAT_VERSION,
+    Dataset,
+    TrajectoryRecord,
+    load_dataset,
+    save_dataset,
+    split_validation,
+)
 from hcdrnn.data.generate import GeneratorConfig, generate_dataset
 
 __all__ = [
@@ -11,4 +18,5 @@ __all__ = [
     "generate_dataset",
     "load_dataset",
     "save_dataset",
+    "split_validation",
 ]

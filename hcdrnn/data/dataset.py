@@ -262,6 +262,28 @@ class Dataset:
         )
 
 
+def split_validation(
+    records: list[TrajectoryRecord], fraction: float, seed: int = 0
+) -> tuple[list[TrajectoryRecord], list[TrajectoryRecord]]:
+    """Cut training trajectories into ``(fit, validation)`` by whole trajectory, deterministically.
+
+    The trajectories are ranked by the SHA-256 of ``seed`` and their name (so the choice does not
+    depend on their order or on any RNG), and the first ``round(fraction·n)`` (at least 1 and at most
+    ``n − 1`` when ``fraction > 0``) are the validation set; ``n < 2`` or ``fraction = 0`` leaves it
+    empty. Both lists keep the input order; together they are the input, without overlap.
+    """
+    if isinstance(fraction, bool) or not isinstance(fraction, (int, float)) or not 0.0 <= fraction < 1.0:
+        raise DatasetError(f"validation fraction must be a number in [0, 1), got {fraction!r}")
+    names = [r.name for r in records]
+    if len(set(names)) != len(names):
+        raise DatasetError("split_validation: trajectory names must be unique")
+    n = len(records)
+    n_val = 0 if fraction == 0 or n < 2 else min(max(1, round(fraction * n)), n - 1)
+    rank = sorted(names, key=lambda name: hashlib.sha256(f"{seed}\0{name}".encode()).hexdigest())
+    chosen = set(rank[:n_val])
+    return [r for r in records if r.name not in chosen], [r for r in records if r.name in chosen]
+
+
 # ---------------------------------------------------------------------------------------- validation
 Label = Callable[[str, "str | None"], str]
 

@@ -195,9 +195,10 @@ def check_resumable(ckpt: dict[str, Any], where: str = "checkpoint") -> None:
     if rng.shape != torch.get_rng_state().shape:
         raise _fail(where, "rng['torch']", f"has shape {tuple(rng.shape)}, torch.get_rng_state() {tuple(torch.get_rng_state().shape)}")
     metrics = ckpt["metrics"]
-    best = metrics.get("best_test_mse", 0.0)
-    if isinstance(best, bool) or not isinstance(best, (int, float)):
-        raise _fail(where, "metrics['best_test_mse']", f"must be a number, got {best!r:.40}")
+    for key in ("best_val_mse", "best_test_mse"):
+        best = metrics.get(key)
+        if best is not None and (isinstance(best, bool) or not isinstance(best, (int, float))):
+            raise _fail(where, f"metrics[{key!r}]", f"must be a number, got {best!r:.40}")
     if not all(isinstance(h, dict) for h in metrics.get("history", [])):
         raise _fail(where, "metrics['history']", "must be a list of dicts")
     try:

@@ -58,6 +58,14 @@ class TrainConfig(ModelConfig):
     # divergence guard: training stops (DivergenceError) when any trainable weight exceeds this in
     # magnitude, or any loss, weight or MSE is NaN/inf; trained zoo weights stay below ~20; inf disables
     max_abs_weight: float = 1e4
+    # model selection: this fraction of the training trajectories (whole trajectories, chosen by
+    # hcdrnn.data.split_validation with validation_seed) is held out; best.pt is the epoch with the
+    # lowest validation MSE (the training MSE when there is no validation trajectory); the test split
+    # is only reported
+    validation: float = 0.2
+    validation_seed: int = 0
+    # early stopping: stop after this many epochs without a new best validation MSE (0 = never)
+    patience: int = 0
 
     def validate(self) -> None:
         if self.epochs < 0:
@@ -66,6 +74,10 @@ class TrainConfig(ModelConfig):
             raise ConfigError(f"TrainConfig.streams must be >= 1, got {self.streams}")
         if self.chunk < 0:
             raise ConfigError(f"TrainConfig.chunk must be >= 0 (0 = auto), got {self.chunk}")
+        if not 0.0 <= self.validation < 1.0:
+            raise ConfigError(f"TrainConfig.validation must be a fraction in [0, 1), got {self.validation}")
+        if self.patience < 0:
+            raise ConfigError(f"TrainConfig.patience must be >= 0 (0 = no early stopping), got {self.patience}")
         if not self.max_abs_weight > 0.0:
             raise ConfigError(f"TrainConfig.max_abs_weight must be > 0 (inf disables the check), got {self.max_abs_weight}")
         for name in ("lr_out", "lr_in", "lr_ctx", "lr_delta", "delta_init", "lr", "ridge", "t_a", "eps"):

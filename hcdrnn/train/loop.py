@@ -15,10 +15,15 @@
   updates); Adam takes one step per mini-batch of ``<= B`` chunks.
 * Evaluation never chunks: each trajectory runs whole from a fresh state (``streams > 1``: up to ``B``
   trajectories as one padded, masked batch), so the MSE does not depend on ``streams``.
-* Each epoch evaluates the train and test MSE per step ``k`` and output ``j``, in normalised pose
-  units (pose divided by its training spread), writes ``best.pt`` on a new best test MSE, then
-  ``last.pt`` (that order: a crash between the two leaves ``last.pt`` one epoch behind, and the resumed
-  run redoes that epoch and rewrites ``best.pt`` identically).
+* Splits, by whole trajectory: the dataset's ``train`` trajectories minus a validation set carved
+  from them (``[train] validation``, :func:`~hcdrnn.data.split_validation`), the validation set, and
+  the dataset's ``test`` trajectories. Only the first is fitted (normalisation, skip term, weights);
+  the validation MSE selects ``best.pt`` and drives early stopping (``patience``); the test MSE is
+  reported and never selects anything. Without validation trajectories the training MSE selects.
+* Each epoch evaluates the train, validation and test MSE per step ``k`` and output ``j``, in
+  normalised pose units (pose divided by its training spread), writes ``best.pt`` on a new best
+  validation MSE, then ``last.pt`` (that order: a crash between the two leaves ``last.pt`` one epoch
+  behind, and the resumed run redoes that epoch and rewrites ``best.pt`` identically).
 * Before anything is logged or saved, :func:`check_divergence` stops the run with a
   :class:`~hcdrnn.errors.DivergenceError` on a non-finite loss, MSE, weight or dead zone, or a weight
   above ``max_abs_weight``: the checkpoints on disk stay those of the last good epoch.
@@ -39,7 +44,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from hcdrnn.data import Dataset, TrajectoryRecord
+from hcdrnn.data import Dataset, TrajectoryRecord, split_validation
 from hcdrnn.errors import ConfigError, DivergenceError
 from hcdrnn.models import DRNN, HCDRNN, PredictorArray, Windows, build_model, make_windows
 from hcdrnn.optim import ChaosAnnealer, DeadZone, dead_zone_array_epoch, dead_zone_params
@@ -345,7 +350,7 @@ def _log_epoch(writer: Any, epoch: int, metrics: dict[str, Any], trainer: Traine
     """Scalars (MSE per split, step and output; loss; a; dead zones; weight norms), weight
     histograms, and a figure of prediction against truth on ``example`` (a test trajectory)."""
     array = trainer.array
-    for split in ("train", "test"):
+    for split in ("train", "val", "test"):
         mse = metrics.get(f"{split}_mse_table")
         if mse is None:
             continue
@@ -421,6 +426,9 @@ def run_training(
     if resume is not None and "streams" not in resume["config"].get("train", {}):
         # a checkpoint from before `streams` existed trained online: continue it the same way
         config = {**config, "train": {**config["train"], "streams": 1}}
+    if resume is not None and "validation" not in resume["config"].get("train", {}):
+        # a checkpoint from before the validation split fitted every training trajectory: keep doing so
+        config = {**config, "train": {**config["train"], "validation": 0.0}}
     cfg = TrainConfig(**config["train"])
     device = torch.device(cfg.device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -428,7 +436,8 @@ def run_training(
     fingerprint = dataset.fingerprint()
     torch.manual_seed(cfg.seed)
     array = build_model(config["model_name"], **config["model"])
-    train_recs, test_recs = dataset.split("train"), dataset.split("test")
+    train_recs, val_recs = split_validation(dataset.split("train"), cfg.validation, cfg.validation_seed)
+    test_recs = dataset.split("test")
     if not train_recs:
         raise ConfigError("the dataset has no training trajectories")
     train_w = trajectory_windows(train_recs, array)  # CPU for the fits, moved below
@@ -440,14 +449,18 @@ def run_training(
         array.load_state_dict(resume["state_dict"])
     array.to(device)
     train_w = [Windows(*(x.to(device) for x in w)) for w in train_w]
+    val_w = trajectory_windows(val_recs, array, device)
     test_w = trajectory_windows(test_recs, array, device)
     trainer = make_trainer(array, cfg)
-    start, history, best = 0, [], math.inf
+    start, history, best, best_epoch, best_test = 0, [], math.inf, 0, None
     if resume is not None:
         trainer.load_state_dict({"optimizer": resume["optimizer"], "annealer": resume["annealer"]})
         start = int(resume["epoch"])
         history = list(resume["metrics"].get("history", []))
-        best = float(resume["metrics"].get("best_test_mse", math.inf))
+        # a checkpoint from before the validation split selected on test: its best is not carried over
+        best = float(resume["metrics"].get("best_val_mse", math.inf))
+        best_epoch = int(resume["metrics"].get("best_epoch", 0))
+        best_test = resume["metrics"].get("best_test_mse") if "best_val_mse" in resume["metrics"] else None
         _set_rng_states(resume["rng"])
 
     out_dir = Path(out_dir)
@@ -465,6 +478,8 @@ def run_training(
                initial=start, total=cfg.epochs)
     try:
         for epoch in bar:
+            if cfg.patience and epoch - best_epoch >= cfg.patience:
+                break  # early stopping: no new best validation MSE for `patience` epochs
             t0 = time.perf_counter()
             order = list(range(len(train_w)))
             if cfg.shuffle:
@@ -478,18 +493,23 @@ def run_training(
                 good = "the resumed checkpoint is left unchanged" if resume is not None else "no checkpoint was written"
             losses = {"the training loss": stats["loss"], "the mean |e| per network": stats["mean_abs_error"]}
             check_divergence(trainer, epoch + 1, losses, cfg.max_abs_weight, good)
-            train_mse, test_mse = evaluate(array, train_w, cfg.streams), evaluate(array, test_w, cfg.streams)
-            check_divergence(trainer, epoch + 1, {"the train MSE": train_mse, "the test MSE": test_mse},
-                             cfg.max_abs_weight, good)
-            score = float((test_mse if test_mse is not None else train_mse).mean())
+            train_mse = evaluate(array, train_w, cfg.streams)
+            val_mse, test_mse = evaluate(array, val_w, cfg.streams), evaluate(array, test_w, cfg.streams)
+            check_divergence(trainer, epoch + 1, {"the train MSE": train_mse, "the validation MSE": val_mse,
+                                                  "the test MSE": test_mse}, cfg.max_abs_weight, good)
+            score = float((val_mse if val_mse is not None else train_mse).mean())  # never the test split
             improved = score < best
-            best = min(best, score)
+            if improved:
+                best, best_epoch = score, epoch + 1
+                best_test = None if test_mse is None else float(test_mse.mean())
             last = {
                 "epoch": epoch + 1,
                 "train_loss": stats["loss"],
                 "train_mse": float(train_mse.mean()),
+                "val_mse": None if val_mse is None else float(val_mse.mean()),
                 "test_mse": None if test_mse is None else float(test_mse.mean()),
                 "train_mse_table": train_mse.tolist(),
+                "val_mse_table": None if val_mse is None else val_mse.tolist(),
                 "test_mse_table": None if test_mse is None else test_mse.tolist(),
                 "a": stats["a"],
                 "samples_per_s": rate,
@@ -497,7 +517,7 @@ def run_training(
             }
             history.append(last)
             if writer is not None:
-                tables = {"train_mse_table": train_mse, "test_mse_table": test_mse}
+                tables = {"train_mse_table": train_mse, "val_mse_table": val_mse, "test_mse_table": test_mse}
                 _log_epoch(writer, epoch + 1, {**last, **tables}, trainer, stats["a"], test_w[0] if test_w else None)
             ckpt = {
                 "format_version": FORMAT_VERSION,
@@ -507,7 +527,9 @@ def run_training(
                 "optimizer": trainer.optimizer.state_dict(),
                 "annealer": None if trainer.annealer is None else trainer.annealer.state_dict(),
                 "epoch": epoch + 1,
-                "metrics": {"history": history, "best_test_mse": best, **last},
+                # best_test_mse: the test MSE of the selected (best validation) epoch, reported only
+                "metrics": {"history": history, "best_val_mse": best, "best_epoch": best_epoch,
+                            "best_test_mse": best_test, **last},
                 "normalisation": normalisation_of(array),
                 "dataset_fingerprint": fingerprint,
                 "rng": _rng_states(),
@@ -524,11 +546,13 @@ def run_training(
         if writer is not None:
             writer.add_hparams(
                 _scalar_hparams(config),
-                {"hparam/best_test_mse": best, "hparam/train_mse": float(last.get("train_mse", math.nan))},
+                {"hparam/best_val_mse": best,
+                 "hparam/best_test_mse": math.nan if best_test is None else best_test,
+                 "hparam/train_mse": float(last.get("train_mse", math.nan))},
                 run_name=".",
             )
     finally:
         bar.close()
         if writer is not None:
             writer.close()
-    return {**last, "best_test_mse": best}
+    return {**last, "best_val_mse": best, "best_epoch": best_epoch, "best_test_mse": best_test}

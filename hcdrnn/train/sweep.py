@@ -411,7 +411,9 @@ def run_trial(payload: dict[str, Any]) -> dict[str, Any]:
         "seed": config["train"]["seed"],
         "epochs": metrics.get("epoch"),
         "train_mse": metrics.get("train_mse"),
+        "val_mse": metrics.get("val_mse"),
         "test_mse": metrics.get("test_mse"),
+        "best_val_mse": metrics.get("best_val_mse"),
         "best_test_mse": metrics.get("best_test_mse"),
         "train_seconds": train_seconds,
         "wall_seconds": time.perf_counter() - t0,
@@ -445,7 +447,8 @@ def _summary(trials: list[Trial], rows: dict[str, dict[str, Any]]):
 
     frame = pd.DataFrame([rows[t.id] for t in trials])
     done = frame["status"] == STATUS_DONE
-    score = frame["test_mse"].where(frame["test_mse"].notna(), frame["train_mse"]) if "test_mse" in frame else None
+    # ranked on validation (the training MSE where a trial has none), never on test
+    score = frame["val_mse"].where(frame["val_mse"].notna(), frame["train_mse"]) if "val_mse" in frame else None
     frame["_failed"] = ~done
     frame["_score"] = score if score is not None else math.nan
     frame = frame.sort_values(["_failed", "_score"], kind="stable", na_position="last")
@@ -514,7 +517,7 @@ def run_sweep(
     summary = _summary(trials, rows)
     failed = int((summary["status"] != STATUS_DONE).sum())
     notes = [f"{len(trials)} trials of {spec.path} ({spec.method}), {failed} failed; data {data_path}",
-             "MSE in normalised pose units, final epoch (best_test_mse: the best epoch, as in best.pt)",
+             "MSE in normalised pose units, final epoch (best_*: the epoch best.pt holds, chosen on validation)",
              "run directories: trials/<id>/, TensorBoard: runs/<id>"]
-    write_table(out, "summary", summary, f"Sweep {spec.path.stem}: ranked by test MSE", notes)
+    write_table(out, "summary", summary, f"Sweep {spec.path.stem}: ranked by validation MSE", notes)
     return summary
