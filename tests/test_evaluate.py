@@ -40,6 +40,11 @@ def test_prediction_tables_and_figure_from_checkpoints(workspace):
     assert (table5[["DRNN test", "HCDRNN test"]] > 0).all().all()
     # Errors grow with the prediction step, as they must for a cascade.
     assert table5["HCDRNN test"].is_monotonic_increasing
+    scores = pd.read_csv(out / "table5_scores.csv", index_col="model")
+    assert list(scores.columns) == [f"{kind} {k}" for kind in ("test", "planning") for k in (1, 2, 3)]
+    assert {"persistence", "constant velocity", "constant acceleration"} <= set(scores.index)
+    assert sum(i.startswith("ARX") for i in scores.index) == 2 and (scores > 0).all().all()
+    assert (scores.loc["persistence"] > scores.loc["constant velocity"]).all()
     report = (out / "REPORT.md").read_text()
     assert "Table 1" in report and "Table 5" in report and "fig5_training.png" in report
 

@@ -116,6 +116,47 @@ def table5(zoo: dict[str, Trained], dataset: Dataset) -> pd.DataFrame:
     return pd.DataFrame(columns, index=pd.Index(range(1, hp + 1), name="step"))
 
 
+def table5_scores(zoo: dict[str, Trained], dataset: Dataset, *, validation: float = 0.2, seed: int = 0,
+                  max_lags: int = 4) -> pd.DataFrame:
+    """Every zoo member, no-model baselines and least-squares ARX models on the test split: k-step MSE
+    with the recorded forces (``test k``) and the planning score (``planning k``,
+    :mod:`hcdrnn.experiments.planning`), on the same origins, targets and units.
+
+    The ARX models are fitted on the training trajectories less the validation set (as the zoo's
+    checkpoints with ``validation = 0.2``); one has the zoo's window, the other the window up to
+    ``max_lags`` lags with the best validation score. Units: each axis divided by the spread of those
+    training poses, mean over the six outputs. The plans are drawn with ``seed``.
+    """
+    from hcdrnn.control.predictors import fit_arx
+    from hcdrnn.data.dataset import split_validation
+    from hcdrnn.experiments import planning
+
+    fit, val = split_validation(dataset.split("train"), validation)
+    test = dataset.split("test")
+    hp = {t.model.config.hp for t in zoo.values()} or {3}
+    if len(hp) > 1:
+        raise ValueError(f"the zoo's arrays predict different horizons {sorted(hp)}")
+    hp = hp.pop()
+    lags = max([max_lags] + [max(t.model.config.n_u, t.model.config.n_y) for t in zoo.values()])
+    scale = planning.pose_spread(fit)
+    origins = planning.make_origins(test, dataset, hp, lags=lags, seed=seed)
+    best, _ = planning.best_arx_window(fit, planning.make_origins(val, dataset, hp, lags=lags, seed=seed + 1),
+                                       scale, max_lags)
+    pairs = [(torch.as_tensor(r.pose), torch.as_tensor(r.forces)) for r in fit]
+    zoo_window = (zoo["hcdrnn"].model.config.n_y, zoo["hcdrnn"].model.config.n_u) if "hcdrnn" in zoo else (2, 3)
+    rows: dict[str, dict[str, torch.Tensor]] = {}
+    for name, t in zoo.items():
+        rows[ZOO.get(name, name)] = planning.score_array(t.model, test, origins, scale)
+    for label, kind in (("persistence", "hold"), ("constant velocity", "velocity"), ("constant acceleration", "acceleration")):
+        rows[label] = planning.score(planning.extrapolation_model(kind), origins, scale)
+    for tag, (n_y, n_u) in (("zoo's window", zoo_window), ("best window on validation", best)):
+        arx = fit_arx(pairs, n_y=n_y, n_u=n_u, hp=hp)
+        rows[f"ARX n_y={n_y}, n_u={n_u} ({tag})"] = planning.score(planning.arx_model(arx), origins, scale)
+    table = {label: {f"{kind} {k + 1}": float(v[kind][k].mean()) for kind in ("test", "planning") for k in range(hp)}
+             for label, v in rows.items()}
+    return pd.DataFrame.from_dict(table, orient="index").rename_axis("model")
+
+
 def figure5(trained: Trained):
     """Traces of the training MSE and of the chaos parameter ``a`` over the epochs (the paper's Fig. 5)."""
     import matplotlib

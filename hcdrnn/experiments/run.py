@@ -93,10 +93,18 @@ def _prediction_stage(stage: str, zoo, dataset, out: Path) -> str:
                            "Table 2: k-step-ahead MSE on the sinusoidal path (27)",
                            [units, "The paper's Table 2 lost its values in the OCR; nothing to compare with."])
     if stage == "table5":
-        return write_table(out, "table5", prediction.table5(zoo, dataset),
+        text = write_table(out, "table5", prediction.table5(zoo, dataset),
                            "Table 5: DRNN against HCDRNN (train and test), with the MLP and GRU baselines",
                            [units, "Paper: DRNN step-3 training MSE 9.10e-1 is probably 9.10e-3 (NOTES.md §7). "
                                    "The paper's normalisation is unknown, so its values are not in our units."])
+        return text + "\n" + write_table(
+            out, "table5_scores", prediction.table5_scores(zoo, dataset),
+            "Table 5b: k-step MSE on the test split, recorded forces and random plans (planning score)",
+            [units.replace("its training-data scale", "the spread of the fitted training poses"),
+             "test k: the recorded forces; planning k: from every test origin a seeded random force plan "
+             "(0-16 N, ±2 N/sample, independent of the state) drives the true plant; the model predicts its response.",
+             "ARX: least squares on the training trajectories less the validation set; the best window "
+             "(n_y, n_u <= 4) is chosen on the validation set."])
     if "hcdrnn" not in zoo:
         return "## Figure 5\n\nSkipped: no HCDRNN checkpoint.\n"
     save_figure(prediction.figure5(zoo["hcdrnn"]), out / "fig5_training.png")
