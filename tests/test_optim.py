@@ -189,6 +189,37 @@ def test_annealer_follows_eq_3():
     torch.testing.assert_close(model.chaos, a)
 
 
+def test_annealer_budget_reaches_the_end_state_on_an_error_floor():
+    # an error that never falls (a floor): eq. (3) alone keeps a = μ_max; with a budget of 4 steps,
+    # β = k/4 after step k, and a = 0 exactly at the end of the budget
+    model = build_model("hcdrnn", groups=2)
+    plain = ChaosAnnealer(model)
+    assert all(torch.all(plain.step(0.3) == 4.0) for _ in range(6))
+    budget = ChaosAnnealer(model)
+    for k in range(1, 4):
+        torch.testing.assert_close(budget.step(0.3, progress=k / 4), torch.full((2,), 4.0 * math.exp(-(k / 4) / 0.07)))
+    assert torch.all(budget.step(0.3, progress=1.0) == 0.0) and torch.all(model.chaos == 0.0)
+    assert torch.all(budget.step(0.3, progress=1.5) == 0.0)  # stays at the end state
+    # a fast-falling error anneals faster than the budget: β = max(1 − ē/ē(0), progress)
+    fast = ChaosAnnealer(model)
+    fast.step(0.4, progress=0.1)
+    torch.testing.assert_close(fast.step(0.2, progress=0.2), torch.full((2,), 4.0 * math.exp(-0.5 / 0.07)))
+    with pytest.raises(ValueError, match="progress"):
+        fast.step(0.2, progress=-1.0)
+
+
+def test_training_with_anneal_epochs_ends_with_a_zero(tmp_path):
+    from hcdrnn.data import GeneratorConfig, generate_dataset
+    from hcdrnn.train import load_checkpoint, resolve_config, run_training
+
+    ds = generate_dataset(None, GeneratorConfig(trajectories=3, duration=0.4, paper_paths=False), progress=False)
+    cfg = resolve_config("predictor_array", {"model": {"hp": 1}, "train": {"anneal_epochs": 2}}, {"epochs": 3})
+    run_training(cfg, ds, tmp_path, progress=False)
+    ckpt = load_checkpoint(tmp_path / "last.pt")
+    assert [h["a"] for h in ckpt["metrics"]["history"]][1:] == [0.0, 0.0]
+    assert torch.all(ckpt["state_dict"]["member.chaos"] == 0.0)
+
+
 def test_annealer_state_dict_round_trip():
     model = build_model("predictor_array", member="hcdrnn")
     annealer = ChaosAnnealer(model, t_a=0.1)

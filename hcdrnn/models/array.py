@@ -51,6 +51,7 @@ state crosses two trajectories.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal, NamedTuple
@@ -134,6 +135,10 @@ class PredictorArrayConfig(ModelConfig):
     # how poses and forces are scaled before the networks see them: per-column mean and standard
     # deviation ("zscore"), or min-max onto [-1, 1] over the training data ("minmax", the issue's wording) [J]
     normalisation: Literal["zscore", "minmax"] = "zscore"
+    # the member networks' output weights (and output bias) at construction: "zero" starts the array
+    # exactly at its skip term (the ARX; without skip, at the extrapolation), so the networks only add
+    # what they learn; "random" (the paper's init) adds the untrained networks' output on top [J]
+    output_init: Literal["random", "zero"] = "zero"
 
     def validate(self) -> None:
         for name in ("n_outputs", "n_forces", "n_u", "n_y", "hp"):
@@ -168,7 +173,8 @@ class Cascade(NamedTuple):
 
 @register_model("predictor_array")
 @register_model(
-    "predictor_array_paper", member="hcdrnn_paper", inputs="own", target="absolute", skip=False, n_u=3, n_y=2, hp=3
+    "predictor_array_paper", member="hcdrnn_paper", inputs="own", target="absolute", skip=False, n_u=3, n_y=2, hp=3,
+    output_init="random",
 )
 class PredictorArray(nn.Module):
     """``H_p`` levels of ``n_outputs`` single-output networks predicting ``y(t+1) … y(t+H_p)``.
@@ -193,6 +199,11 @@ class PredictorArray(nn.Module):
         self.config = config
         n_out, groups, m = config.n_outputs, config.hp * config.n_outputs, config.n_inputs
         self.member = build_model(config.member, **config.member_options, groups=groups, n_inputs=m)
+        if config.output_init == "zero":
+            with torch.no_grad():
+                for name in ("w_out", "b_out"):
+                    if getattr(self.member, name, None) is not None:
+                        getattr(self.member, name).zero_()
         self.skip_weight = nn.Parameter(torch.zeros(groups, m)) if config.skip else None
         self.skip_bias = nn.Parameter(torch.zeros(groups)) if config.skip else None
         self.register_buffer("pose_mean", torch.zeros(n_out))
@@ -351,10 +362,13 @@ class PredictorArray(nn.Module):
         self.target_scale.copy_(_spread(torch.cat(residuals)))
 
     @torch.no_grad()
-    def fit_skip(self, windows: Windows, ridge: float = 1e-6) -> None:
+    def fit_skip(self, windows: Windows, ridge: float = 1e-10) -> None:
         """Fit the skip term by ridge least squares to the network targets, with teacher-forced inputs.
 
-        The member networks are left out of the fit (they learn the remainder afterwards).
+        The member networks are left out of the fit (they learn the remainder afterwards). The fit runs
+        in float64 whatever the array's dtype: consecutive pose lags are nearly collinear, and the
+        directions that carry the acceleration (their differences) have Gram eigenvalues of order
+        1e-8 in normalised units, which float32 or a larger ridge would wipe out.
 
         Parameters
         ----------
@@ -365,21 +379,23 @@ class PredictorArray(nn.Module):
         """
         if self.skip_weight is None:
             raise ConfigError("fit_skip needs a PredictorArray built with skip=True")
-        windows = Windows(*(w.reshape(-1, *w.shape[-2:]) for w in windows))  # one leading axis
-        ypast, useq = self._normalised_history(windows.pose_hist, windows.force_hist, windows.forces)
-        target = (windows.target - self.pose_mean) / self.pose_scale  # (W, H_p, n_out)
+        wide = copy.deepcopy(self).to(torch.float64)  # the normalisation buffers in float64
+        n = windows.forces.shape[:-2].numel()  # (not -1: force_hist is empty for n_u = 1)
+        windows = Windows(*(w.reshape(n, *w.shape[-2:]).to(torch.float64) for w in windows))  # one leading axis
+        ypast, useq = wide._normalised_history(windows.pose_hist, windows.force_hist, windows.forces)
+        target = (windows.target - wide.pose_mean) / wide.pose_scale  # (W, H_p, n_out)
         xs, rs = [], []
         for k in range(self.config.hp):
-            xs.append(self._level_inputs(ypast, useq, k))  # (W, n_out, m)
-            rs.append((target[:, k] - self._extrapolate(ypast)) / self.target_scale)  # (W, n_out)
+            xs.append(wide._level_inputs(ypast, useq, k))  # (W, n_out, m)
+            rs.append((target[:, k] - wide._extrapolate(ypast)) / wide.target_scale)  # (W, n_out)
             ypast = torch.cat([ypast, target[:, k : k + 1]], dim=-2)
         x, r = torch.cat(xs, -2).transpose(0, 1), torch.cat(rs, -1).T  # (G, W, m), (G, W)
         x = torch.cat([x, torch.ones_like(x[..., :1])], dim=-1)  # (G, W, m+1), intercept column
         gram = x.transpose(-1, -2) @ x / x.shape[1] + ridge * torch.eye(x.shape[-1], dtype=x.dtype)  # (G, m+1, m+1)
         rhs = (x.transpose(-1, -2) @ r.unsqueeze(-1)) / x.shape[1]  # (G, m+1, 1)
         coef = torch.linalg.solve(gram, rhs).squeeze(-1)  # (G, m+1)
-        self.skip_weight.copy_(coef[:, :-1])
-        self.skip_bias.copy_(coef[:, -1])
+        self.skip_weight.copy_(coef[:, :-1].to(self.skip_weight.dtype))
+        self.skip_bias.copy_(coef[:, -1].to(self.skip_bias.dtype))
 
 
 def _mean_spread(x: Tensor) -> tuple[Tensor, Tensor]:

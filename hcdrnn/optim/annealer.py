@@ -10,6 +10,13 @@ where ``ē(0)`` is the error passed to the first :meth:`ChaosAnnealer.step`. The
 ``ē(0)``. The rule is applied as printed at every epoch, so ``a`` returns if ``ē`` climbs back above
 ``ε``. ``ē`` may be a scalar or one value per network (shape of the models' ``chaos`` buffers, e.g.
 ``(G,)``), so each of the array's networks anneals on its own error.
+
+On its own the rule reaches its end state only if the error falls to ``ε`` or towards zero. A
+predictor whose error has a floor (noise, or a fitted linear skip term that leaves the networks only a
+small remainder) keeps ``β`` near 0 and ``a`` near ``μ_max``. ``step(ē, progress=p)`` therefore takes
+``β = max(clip(1 − ē/ē(0), 0, 1), p)`` with ``p`` the fraction of an annealing budget done (e.g.
+epoch / anneal_epochs), and sets ``a = 0`` once ``β ≥ 1``: the end state is reached after the budget
+whatever the error does, and earlier where the error falls fast.
 """
 
 from __future__ import annotations
@@ -62,19 +69,27 @@ class ChaosAnnealer:
         self.last_a = torch.full_like(self.buffers[0], self.mu_max)
         self._write(self.last_a)
 
-    def _anneal(self, e: Tensor) -> Tensor:
-        """Eq. (3): ``a`` for the error ``ē``, given ``ē(0)``."""
+    def _anneal(self, e: Tensor, progress: float | None) -> Tensor:
+        """Eq. (3): ``a`` for the error ``ē``, given ``ē(0)`` (and ``β ≥ progress``, ``a = 0`` at ``β ≥ 1``)."""
         e0 = self.initial_error
         beta = (1.0 - e / e0.clamp_min(torch.finfo(e.dtype).tiny)).clamp(0.0, 1.0)
+        if progress is not None:
+            beta = beta.clamp_min(min(float(progress), 1.0))
         a = self.mu_0 + (self.mu_max - self.mu_0) * torch.exp(-beta / self.t_a)
-        return torch.where(e > self.eps, a, torch.zeros_like(a))
+        done = (e <= self.eps) | ((beta >= 1.0) if progress is not None else torch.zeros_like(e, dtype=torch.bool))
+        return torch.where(done, torch.zeros_like(a), a)
 
-    def step(self, mean_abs_error: Tensor | float) -> Tensor:
-        """Update ``a`` from the epoch's mean absolute error and write it into the model; returns ``a``."""
+    def step(self, mean_abs_error: Tensor | float, progress: float | None = None) -> Tensor:
+        """Update ``a`` from the epoch's mean absolute error and write it into the model; returns ``a``.
+
+        ``progress``: the fraction of the annealing budget done after this step (None: eq. 3 alone).
+        """
+        if progress is not None and not (isinstance(progress, (int, float)) and progress >= 0.0):
+            raise ValueError(f"progress must be a number >= 0, got {progress!r}")
         e = torch.as_tensor(mean_abs_error, dtype=self.buffers[0].dtype, device=self.buffers[0].device)
         if self.initial_error is None:
             self.initial_error = e.detach().clone()
-        self.last_a = torch.broadcast_to(self._anneal(e), self.buffers[0].shape).clone()
+        self.last_a = torch.broadcast_to(self._anneal(e, progress), self.buffers[0].shape).clone()
         self._write(self.last_a)
         return self.last_a
 

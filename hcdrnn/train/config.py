@@ -43,9 +43,15 @@ class TrainConfig(ModelConfig):
     mu_0: float = 0.0
     t_a: float = 0.07
     eps: float = 0.01
+    # annealing budget: after epoch e, β >= e / anneal_epochs, so a reaches its end state (0) by this
+    # epoch whatever the error does; 0 = eq. (3) on the error alone (a stays near mu_max when the
+    # error has a floor)
+    anneal_epochs: int = 0
     # Adam (MLP/GRU members): one step per trajectory, loss = MSE in network units
     lr: float = 1e-3
-    ridge: float = 1e-6  # Tikhonov term of the skip fit (arrays with skip=True)
+    # Tikhonov term of the skip fit (arrays with skip=True), on the normalised Gram matrix; the
+    # acceleration-carrying directions have eigenvalues near 1e-8, so 1e-6 would suppress them
+    ridge: float = 1e-10
     shuffle: bool = True  # visit training trajectories (chunks) in a seeded random order each epoch
     # independent streams trained as one batch: trajectories are cut into contiguous chunks (each from a
     # fresh recurrent state, with the real n_y/n_u history) and every dead-zone step updates all networks
@@ -76,6 +82,8 @@ class TrainConfig(ModelConfig):
             raise ConfigError(f"TrainConfig.chunk must be >= 0 (0 = auto), got {self.chunk}")
         if not 0.0 <= self.validation < 1.0:
             raise ConfigError(f"TrainConfig.validation must be a fraction in [0, 1), got {self.validation}")
+        if self.anneal_epochs < 0:
+            raise ConfigError(f"TrainConfig.anneal_epochs must be >= 0 (0 = eq. 3 alone), got {self.anneal_epochs}")
         if self.patience < 0:
             raise ConfigError(f"TrainConfig.patience must be >= 0 (0 = no early stopping), got {self.patience}")
         if not self.max_abs_weight > 0.0:

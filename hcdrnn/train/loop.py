@@ -156,6 +156,7 @@ class Trainer:
 
     def __init__(self, array: PredictorArray, cfg: TrainConfig) -> None:
         self.array, self.cfg = array, cfg
+        self.epoch = 0  # epochs done before the current one (run_training sets it)
         self.dead_zone = uses_dead_zone(array)
         if self.dead_zone:
             self.optimizer: torch.optim.Optimizer = DeadZone(
@@ -230,7 +231,9 @@ def _finish_epoch(trainer: Trainer, err_sum: Tensor | None, loss_sum: float, sam
     mean_abs = None if err_sum is None else err_sum / max(samples, 1)
     a = None
     if trainer.annealer is not None and mean_abs is not None:
-        a = float(trainer.annealer.step(mean_abs).mean())
+        budget = trainer.cfg.anneal_epochs
+        progress = (trainer.epoch + 1) / budget if budget else None
+        a = float(trainer.annealer.step(mean_abs, progress).mean())
     return {"mean_abs_error": mean_abs, "loss": loss_sum / max(samples, 1), "samples": samples, "a": a}
 
 
@@ -485,6 +488,7 @@ def run_training(
             if cfg.shuffle:
                 gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)  # no global RNG: resume-exact
                 order = torch.randperm(len(train_w), generator=gen).tolist()
+            trainer.epoch = epoch
             stats = train_epoch(trainer, train_w, order)
             rate = stats["samples"] / max(time.perf_counter() - t0, 1e-9)
             if epoch > start:

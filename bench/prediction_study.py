@@ -1,0 +1,130 @@
+"""Short training runs scored on the validation split (k-step MSE and planning score), for docs/prediction-study.md.
+
+    python bench/prediction_study.py window [--members hcdrnn mlp gru] [--epochs 3] [--fit 8]
+    python bench/prediction_study.py chaos  [--epochs 3] [--seeds 0 1 2] [--fit 8]
+    python bench/prediction_study.py shares
+
+``window`` trains each member with each input window (pose lags n_y, force lags n_u, inputs own/all);
+``chaos`` trains HCDRNN arrays with the annealer, with ``a`` fixed and with ``a ≡ 0`` over several
+seeds; ``shares`` prints the feed-forward / feedback / excitation shares of the applied forces' variance.
+``--fit N`` trains on the first N fitted trajectories only (a subset, to keep runs short); the
+validation set is always the full one of ``split_validation(train, 0.2)``. Nothing here reads the test split.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from hcdrnn.data import Dataset, load_dataset, split_validation  # noqa: E402
+from hcdrnn.experiments import planning  # noqa: E402
+from hcdrnn.models import build_model  # noqa: E402
+from hcdrnn.train import (  # noqa: E402
+    build_from_checkpoint,
+    load_checkpoint,
+    prepare_array,
+    resolve_config,
+    run_training,
+    trajectory_windows,
+)
+
+WINDOWS = {  # label: (n_y, n_u, inputs)
+    "paper (2,3) own": (2, 3, "own"),
+    "(2,3) all": (2, 3, "all"),
+    "(3,3) all": (3, 3, "all"),
+    "(3,4) all": (3, 4, "all"),
+    "(4,4) all": (4, 4, "all"),
+}
+CHAOS = {  # label: [train] overrides
+    "annealed (eq. 3)": {},
+    "a fixed = 4": {"mu_0": 4.0, "mu_max": 4.0},
+    "a = 0": {"mu_0": 0.0, "mu_max": 0.0},
+}
+
+
+def subset(dataset: Dataset, fit_count: int | None) -> Dataset:
+    """The dataset with the first ``fit_count`` fitted training trajectories kept (and the full validation set)."""
+    fit, val = split_validation(dataset.split("train"), 0.2)
+    keep = {r.name for r in (fit if fit_count is None else fit[:fit_count]) + val}
+    trajectories = {n: r for n, r in dataset.trajectories.items() if r.split != "train" or n in keep}
+    return Dataset(dataset.plant, dataset.dt, trajectories, dataset.generator)
+
+
+def val_scores(model, dataset: Dataset) -> dict[str, list[float]]:
+    """k-step MSE and planning score on the full dataset's validation set, in the units of Table 5b."""
+    fit, val = split_validation(dataset.split("train"), 0.2)
+    origins = planning.make_origins(val, dataset, model.config.hp, lags=4, seed=1)
+    s = planning.score_array(model, val, origins, planning.pose_spread(fit))
+    return {k: v.mean(-1).tolist() for k, v in s.items()}
+
+
+def train_and_score(label: str, model_cfg: dict, train_cfg: dict, data: Dataset, full: Dataset) -> dict:
+    cfg = resolve_config("predictor_array", {"model": model_cfg, "train": {"validation": 0.2, **train_cfg}})
+    t0 = time.perf_counter()
+    if cfg["train"]["epochs"] == 0:  # the array as initialised: normalisation and skip term fitted, networks untrained
+        torch.manual_seed(cfg["train"]["seed"])
+        model = build_model("predictor_array", **cfg["model"])
+        fit, _ = split_validation(data.split("train"), 0.2)
+        prepare_array(model, fit, trajectory_windows(fit, model), cfg["train"]["ridge"])
+        row = {"label": label, "seed": cfg["train"]["seed"], "epochs": 0,
+               **{f"val_{k}": v for k, v in val_scores(model.eval(), full).items()}}
+        print(json.dumps(row), flush=True)
+        return row
+    with tempfile.TemporaryDirectory() as tmp:
+        m = run_training(cfg, data, tmp, progress=False)
+        best = load_checkpoint(Path(tmp) / "best.pt")
+        model = build_from_checkpoint(best)
+        hist = best["metrics"]["history"]
+    row = {"label": label, "seed": cfg["train"]["seed"], "epochs": m["epoch"], "best_epoch": m["best_epoch"],
+           "val_mse": [h["val_mse"] for h in hist], "a": [h["a"] for h in hist],
+           **{f"val_{k}": v for k, v in val_scores(model, full).items()}, "seconds": time.perf_counter() - t0}
+    print(json.dumps(row), flush=True)
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("study", choices=("window", "chaos", "shares"))
+    p.add_argument("--data", type=Path, default=Path("data/stewart.h5"))
+    p.add_argument("--members", nargs="+", default=["hcdrnn", "mlp", "gru"])
+    p.add_argument("--windows", nargs="+", default=list(WINDOWS), choices=list(WINDOWS))
+    p.add_argument("--epochs", type=int, default=3)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--fit", type=int, default=None, help="fitted trajectories kept (default: all)")
+    p.add_argument("--model", default="{}", help="JSON of extra [model] fields for every run")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    full = load_dataset(args.data)
+    if args.study == "shares":
+        from hcdrnn.data.generate import force_variance_shares
+
+        for split in ("train", "test"):
+            recs = [r for r in full.split(split) if "forces_excitation" in r.extras]
+            print(split, json.dumps(force_variance_shares(recs)))
+        return 0
+    data = subset(full, args.fit)
+    extra = json.loads(args.model)
+    if args.study == "window":
+        for member in args.members:
+            for label in args.windows:
+                n_y, n_u, inputs = WINDOWS[label]
+                model = {"member": member, "n_y": n_y, "n_u": n_u, "inputs": inputs, **extra}
+                train_and_score(f"{member} {label}", model, {"epochs": args.epochs, "seed": args.seeds[0]}, data, full)
+    else:
+        for label, over in CHAOS.items():
+            for seed in args.seeds:
+                train_and_score(label, {"member": "hcdrnn", **extra}, {"epochs": args.epochs, "seed": seed, **over},
+                                data, full)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
