@@ -43,8 +43,9 @@ WINDOWS = {  # label: (n_y, n_u, inputs)
     "(3,4) all": (3, 4, "all"),
     "(4,4) all": (4, 4, "all"),
 }
-CHAOS = {  # label: [train] overrides
-    "annealed (eq. 3)": {},
+CHAOS = {  # label: [train] overrides ({epochs} is replaced by --epochs)
+    "annealed (eq. 3 alone)": {},
+    "annealed, budget = epochs": {"anneal_epochs": "{epochs}"},
     "a fixed = 4": {"mu_0": 4.0, "mu_max": 4.0},
     "a = 0": {"mu_0": 0.0, "mu_max": 0.0},
 }
@@ -90,9 +91,43 @@ def train_and_score(label: str, model_cfg: dict, train_cfg: dict, data: Dataset,
     return row
 
 
+def generator_study(full: Dataset, factors: list[float], feedback_bandwidth: float | None = None) -> int:
+    """ARX models fitted on datasets whose excitation is scaled (same seed: the same paths, split and
+    noise shapes), scored on the default dataset's validation origins."""
+    from dataclasses import replace
+
+    from hcdrnn.control.predictors import fit_arx
+    from hcdrnn.data import GeneratorConfig, generate_dataset
+    from hcdrnn.data.generate import force_variance_shares
+
+    fit0, val0 = split_validation(full.split("train"), 0.2)
+    scale = planning.pose_spread(fit0)
+    origins = planning.make_origins(val0, full, 3, lags=4, seed=1)
+    base = GeneratorConfig(**{k: v for k, v in full.generator["config"].items() if k != "excitation"})
+    if feedback_bandwidth is not None:
+        base = replace(base, feedback_bandwidth=feedback_bandwidth)
+    for factor in factors:
+        cfg = replace(base, noise_amplitudes=tuple(a * factor for a in base.noise_amplitudes))
+        ds = generate_dataset(full.plant, cfg, progress=False)
+        fit, _ = split_validation(ds.split("train"), 0.2)
+        assert [r.name for r in fit] == [r.name for r in fit0]
+        assert factor != 1.0 or feedback_bandwidth is not None or ds.fingerprint() == full.fingerprint()
+        clipped = float(sum(((r.forces <= 0.0) | (r.forces >= 16.0)).mean() for r in fit) / len(fit))
+        pairs = [(torch.as_tensor(r.pose), torch.as_tensor(r.forces)) for r in fit]
+        for n_y, n_u in ((2, 3), (3, 4), (4, 4)):
+            s = planning.score(planning.arx_model(fit_arx(pairs, n_y=n_y, n_u=n_u, hp=3)), origins, scale)
+            print(json.dumps({"noise_scale": factor, "feedback_bandwidth": cfg.feedback_bandwidth, "shares": force_variance_shares(fit), "clipped": clipped,
+                              "arx": [n_y, n_u], **{f"val_{k}": v.mean(-1).tolist() for k, v in s.items()}}),
+                  flush=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("study", choices=("window", "chaos", "shares"))
+    p.add_argument("study", choices=("window", "chaos", "shares", "generator"))
+    p.add_argument("--noise-scale", type=float, nargs="+", default=[1.0, 3.0, 6.0],
+                   help="generator: excitation amplitudes multiplied by these factors")
+    p.add_argument("--feedback-bandwidth", type=float, default=None, help="generator: feedback bandwidth in Hz")
     p.add_argument("--data", type=Path, default=Path("data/stewart.h5"))
     p.add_argument("--members", nargs="+", default=["hcdrnn", "mlp", "gru"])
     p.add_argument("--windows", nargs="+", default=list(WINDOWS), choices=list(WINDOWS))
@@ -110,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
             recs = [r for r in full.split(split) if "forces_excitation" in r.extras]
             print(split, json.dumps(force_variance_shares(recs)))
         return 0
+    if args.study == "generator":
+        return generator_study(full, args.noise_scale, args.feedback_bandwidth)
     data = subset(full, args.fit)
     extra = json.loads(args.model)
     if args.study == "window":
@@ -121,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         for label, over in CHAOS.items():
             for seed in args.seeds:
+                over = {k: args.epochs if v == "{epochs}" else v for k, v in over.items()}
                 train_and_score(label, {"member": "hcdrnn", **extra}, {"epochs": args.epochs, "seed": seed, **over},
                                 data, full)
     return 0
