@@ -95,7 +95,8 @@ def test_absurd_learning_rate_exits_2_with_one_line(dataset, tmp_path, capsys):
     assert len(err) == 1, err
     assert err[0].startswith("error: training diverged at epoch 1: ")
     assert "'member.w_" in err[0]  # names the exploding layer
-    assert not (out / "last.pt").exists() and not (out / "best.pt").exists()
+    assert not (out / "last.pt").exists()
+    assert load_checkpoint(out / "best.pt")["epoch"] == 0  # only the array before training (select_initial)
 
 
 def test_huge_value_in_the_data_is_caught(dataset, tmp_path):

@@ -72,7 +72,8 @@ def test_local_sweep_writes_trials_and_ranked_summary(local_sweep):
         row = summary.set_index("id").loc[tid]
         assert ckpt["config"]["train"]["seed"] == row["seed"]
         assert ckpt["config"]["model"]["member_options"]["hidden"] == row["model.member_options.hidden"]
-        assert ckpt["metrics"]["test_mse"] == pytest.approx(row["test_mse"], rel=1e-12)
+        assert load_checkpoint(trial / "last.pt")["metrics"]["test_mse"] == pytest.approx(row["test_mse"], rel=1e-12)
+        assert ckpt["metrics"]["best_test_mse"] == pytest.approx(row["best_test_mse"], rel=1e-12)  # the selected epoch
 
 
 def test_ray_backend_gives_identical_metrics(local_sweep, data_file, tmp_path):

@@ -298,3 +298,24 @@ def test_validation_and_patience_validated():
         resolve_config("predictor_array", {"model": {}, "train": {"validation": 1.0}})
     with pytest.raises(HcdrnnError, match="patience"):
         resolve_config("predictor_array", {"model": {}, "train": {"patience": -1}})
+
+
+def test_the_array_before_training_is_the_first_candidate(dataset, tmp_path):
+    # with lr = 0 no epoch changes the weights, so no epoch beats the prepared array (epoch 0) on
+    # validation: best.pt is it, and it predicts exactly as a freshly prepared array
+    from hcdrnn.data import split_validation
+    from hcdrnn.models import build_model
+    from hcdrnn.train import prepare_array, run_training
+
+    cfg = resolve_config("predictor_array", {"model": {"hp": 2, "member": "mlp"}, "train": {"lr": 0.0}}, {"epochs": 2})
+    m = run_training(cfg, dataset, tmp_path / "a", progress=False)
+    best = load_checkpoint(tmp_path / "a" / "best.pt")
+    assert best["epoch"] == m["best_epoch"] == 0 and best["metrics"]["history"] == []
+    torch.manual_seed(cfg["train"]["seed"])
+    fresh = build_model("predictor_array", **cfg["model"])
+    fit, _ = split_validation(dataset.split("train"), cfg["train"]["validation"])
+    prepare_array(fresh, fit, trajectory_windows(fit, fresh), cfg["train"]["ridge"])
+    for k, v in fresh.state_dict().items():
+        assert torch.equal(best["state_dict"][k], v), k
+    cfg["train"]["select_initial"] = False
+    assert run_training(cfg, dataset, tmp_path / "b", progress=False)["best_epoch"] == 1

@@ -72,6 +72,9 @@ class TrainConfig(ModelConfig):
     validation_seed: int = 0
     # early stopping: stop after this many epochs without a new best validation MSE (0 = never)
     patience: int = 0
+    # the array as prepared (fitted normalisation and skip term, before any epoch) is the first
+    # candidate for best.pt (epoch 0), so training must beat it on validation to replace it
+    select_initial: bool = True
 
     def validate(self) -> None:
         if self.epochs < 0:

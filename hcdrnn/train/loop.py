@@ -20,6 +20,8 @@
   the dataset's ``test`` trajectories. Only the first is fitted (normalisation, skip term, weights);
   the validation MSE selects ``best.pt`` and drives early stopping (``patience``); the test MSE is
   reported and never selects anything. Without validation trajectories the training MSE selects.
+  With ``select_initial`` the array as prepared (before any epoch) is the first candidate: ``best.pt``
+  holds it, as epoch 0, until an epoch beats it.
 * Each epoch evaluates the train, validation and test MSE per step ``k`` and output ``j``, in
   normalised pose units (pose divided by its training spread), writes ``best.pt`` on a new best
   validation MSE, then ``last.pt`` (that order: a crash between the two leaves ``last.pt`` one epoch
@@ -409,6 +411,40 @@ def _set_rng_states(states: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(states["cuda"])
 
 
+def _selection_score(train_mse: Tensor, val_mse: Tensor | None) -> float:
+    """The model-selection score: the validation MSE, the training MSE without a validation set; never test."""
+    return float((val_mse if val_mse is not None else train_mse).mean())
+
+
+def _mse_metrics(train_mse: Tensor, val_mse: Tensor | None, test_mse: Tensor | None) -> dict[str, Any]:
+    """Mean and per-(step, output) MSE of each split, as plain data."""
+    out: dict[str, Any] = {}
+    for split, mse in (("train", train_mse), ("val", val_mse), ("test", test_mse)):
+        out[f"{split}_mse"] = None if mse is None else float(mse.mean())
+    for split, mse in (("train", train_mse), ("val", val_mse), ("test", test_mse)):
+        out[f"{split}_mse_table"] = None if mse is None else mse.tolist()
+    return out
+
+
+def _checkpoint(config: dict[str, Any], trainer: Trainer, epoch: int, metrics: dict[str, Any],
+                fingerprint: str) -> dict[str, Any]:
+    """The checkpoint dict of ``trainer``'s array after ``epoch`` epochs."""
+    array = trainer.array
+    return {
+        "format_version": FORMAT_VERSION,
+        "model_name": config["model_name"],
+        "config": config,
+        "state_dict": {k: v.detach().cpu() for k, v in array.state_dict().items()},
+        "optimizer": trainer.optimizer.state_dict(),
+        "annealer": None if trainer.annealer is None else trainer.annealer.state_dict(),
+        "epoch": epoch,
+        "metrics": metrics,
+        "normalisation": normalisation_of(array),
+        "dataset_fingerprint": fingerprint,
+        "rng": _rng_states(),
+    }
+
+
 def run_training(
     config: dict[str, Any], dataset: Dataset, out_dir: str | Path, logdir: str | Path | None = None,
     *, resume: dict[str, Any] | None = None, progress: bool = True,
@@ -466,6 +502,16 @@ def run_training(
         best_test = resume["metrics"].get("best_test_mse") if "best_val_mse" in resume["metrics"] else None
         _set_rng_states(resume["rng"])
 
+    if resume is None and cfg.select_initial:
+        # the array as prepared (normalisation and skip term fitted, networks untouched) is the first
+        # candidate for best.pt: training must beat it on validation to replace it
+        # (a non-finite MSE skips it; the divergence guard then speaks at epoch 1, naming the cause)
+        tables = [evaluate(array, w, cfg.streams) for w in (train_w, val_w, test_w)]
+        if all(t is None or bool(torch.isfinite(t).all()) for t in tables):
+            best, best_test = _selection_score(*tables[:2]), None if tables[2] is None else float(tables[2].mean())
+            metrics = {"history": [], "best_val_mse": best, "best_epoch": 0, "best_test_mse": best_test,
+                       "epoch": 0, **_mse_metrics(*tables)}
+            save_checkpoint(Path(out_dir) / "best.pt", _checkpoint(config, trainer, 0, metrics, fingerprint))
     out_dir = Path(out_dir)
     if out_dir.is_dir():
         remove_stale_temps(out_dir)  # left by a crash inside save_checkpoint
@@ -494,14 +540,16 @@ def run_training(
             if epoch > start:
                 good = f"the last good checkpoint is {out_dir / 'last.pt'} (epoch {epoch}), left unchanged"
             else:
-                good = "the resumed checkpoint is left unchanged" if resume is not None else "no checkpoint was written"
+                good = "the resumed checkpoint is left unchanged" if resume is not None else (
+                    "no checkpoint of a trained epoch was written"
+                    + (f"; {out_dir / 'best.pt'} holds the array before training (epoch 0)" if best_epoch == 0
+                       and math.isfinite(best) else ""))
             losses = {"the training loss": stats["loss"], "the mean |e| per network": stats["mean_abs_error"]}
             check_divergence(trainer, epoch + 1, losses, cfg.max_abs_weight, good)
-            train_mse = evaluate(array, train_w, cfg.streams)
-            val_mse, test_mse = evaluate(array, val_w, cfg.streams), evaluate(array, test_w, cfg.streams)
+            train_mse, val_mse, test_mse = (evaluate(array, w, cfg.streams) for w in (train_w, val_w, test_w))
             check_divergence(trainer, epoch + 1, {"the train MSE": train_mse, "the validation MSE": val_mse,
                                                   "the test MSE": test_mse}, cfg.max_abs_weight, good)
-            score = float((val_mse if val_mse is not None else train_mse).mean())  # never the test split
+            score = _selection_score(train_mse, val_mse)
             improved = score < best
             if improved:
                 best, best_epoch = score, epoch + 1
@@ -509,12 +557,7 @@ def run_training(
             last = {
                 "epoch": epoch + 1,
                 "train_loss": stats["loss"],
-                "train_mse": float(train_mse.mean()),
-                "val_mse": None if val_mse is None else float(val_mse.mean()),
-                "test_mse": None if test_mse is None else float(test_mse.mean()),
-                "train_mse_table": train_mse.tolist(),
-                "val_mse_table": None if val_mse is None else val_mse.tolist(),
-                "test_mse_table": None if test_mse is None else test_mse.tolist(),
+                **_mse_metrics(train_mse, val_mse, test_mse),
                 "a": stats["a"],
                 "samples_per_s": rate,
                 "epoch_seconds": time.perf_counter() - t0,  # training and evaluation of this epoch
@@ -523,21 +566,9 @@ def run_training(
             if writer is not None:
                 tables = {"train_mse_table": train_mse, "val_mse_table": val_mse, "test_mse_table": test_mse}
                 _log_epoch(writer, epoch + 1, {**last, **tables}, trainer, stats["a"], test_w[0] if test_w else None)
-            ckpt = {
-                "format_version": FORMAT_VERSION,
-                "model_name": config["model_name"],
-                "config": config,
-                "state_dict": {k: v.detach().cpu() for k, v in array.state_dict().items()},
-                "optimizer": trainer.optimizer.state_dict(),
-                "annealer": None if trainer.annealer is None else trainer.annealer.state_dict(),
-                "epoch": epoch + 1,
-                # best_test_mse: the test MSE of the selected (best validation) epoch, reported only
-                "metrics": {"history": history, "best_val_mse": best, "best_epoch": best_epoch,
-                            "best_test_mse": best_test, **last},
-                "normalisation": normalisation_of(array),
-                "dataset_fingerprint": fingerprint,
-                "rng": _rng_states(),
-            }
+            # best_test_mse: the test MSE of the selected (best validation) epoch, reported only
+            metrics = {"history": history, "best_val_mse": best, "best_epoch": best_epoch, "best_test_mse": best_test}
+            ckpt = _checkpoint(config, trainer, epoch + 1, {**metrics, **last}, fingerprint)
             if writer is not None:
                 writer.flush()  # the events up to this epoch are on disk before the checkpoint says so
             if improved:  # best first: see the module docstring
