@@ -406,8 +406,8 @@ def test_minmax_normalisation_maps_training_data_onto_unit_interval():
 
 def test_fit_skip_resolves_the_lag_differences_and_zero_output_starts_at_it():
     # y(t+1) = y(t) + 0.98 (y(t) − y(t−1)) + 1e-4 u(t): a damped double integrator at a small step, whose
-    # damping lives in the lag difference (Gram eigenvalue ~1e-8 after normalisation). The float64 fit with
-    # the default ridge recovers it; a ridge of 1e-6 cannot (the old default).
+    # damping lives in the lag difference (a tiny Gram eigenvalue after normalisation). The float64 fit
+    # with the default ridge recovers it; a ridge of 1e-6 cannot (the old default).
     from hcdrnn.train import evaluate, prepare_array, trajectory_windows
 
     g = torch.Generator().manual_seed(0)
@@ -417,10 +417,10 @@ def test_fit_skip_resolves_the_lag_differences_and_zero_output_starts_at_it():
         y[:, t + 1] = y[:, t] + 0.98 * (y[:, t] - y[:, t - 1]) + 1e-4 * u[:, t].double()
     recs = [type("R", (), {"pose": y[i].float(), "forces": u[i]})() for i in range(3)]
     mse = {}
-    for ridge in (1e-10, 1e-6):
+    for ridge in (1e-13, 1e-6):
         array = build_model("predictor_array", member="mlp", n_y=2, n_u=1, hp=1)
         assert torch.all(array.member.w_out == 0) and torch.all(array.member.b_out == 0)  # output_init="zero"
         w = trajectory_windows(recs, array)
         prepare_array(array, recs, w, ridge)
         mse[ridge] = float(evaluate(array, w).mean() / (array.target_scale**2).mean())  # in network units
-    assert mse[1e-10] < 1e-3 < mse[1e-6], mse
+    assert mse[1e-13] < 1e-3 < mse[1e-6], mse

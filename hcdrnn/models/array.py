@@ -362,13 +362,13 @@ class PredictorArray(nn.Module):
         self.target_scale.copy_(_spread(torch.cat(residuals)))
 
     @torch.no_grad()
-    def fit_skip(self, windows: Windows, ridge: float = 1e-10) -> None:
+    def fit_skip(self, windows: Windows, ridge: float = 1e-13) -> None:
         """Fit the skip term by ridge least squares to the network targets, with teacher-forced inputs.
 
         The member networks are left out of the fit (they learn the remainder afterwards). The fit runs
         in float64 whatever the array's dtype: consecutive pose lags are nearly collinear, and the
-        directions that carry the acceleration (their differences) have Gram eigenvalues of order
-        1e-8 in normalised units, which float32 or a larger ridge would wipe out.
+        directions that carry the acceleration (their differences) have normalised Gram eigenvalues
+        down to ~1e-9 (three pose lags) and ~2e-11 (four), which float32 or a larger ridge wipes out.
 
         Parameters
         ----------

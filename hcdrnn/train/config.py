@@ -50,8 +50,8 @@ class TrainConfig(ModelConfig):
     # Adam (MLP/GRU members): one step per trajectory, loss = MSE in network units
     lr: float = 1e-3
     # Tikhonov term of the skip fit (arrays with skip=True), on the normalised Gram matrix; the
-    # acceleration-carrying directions have eigenvalues near 1e-8, so 1e-6 would suppress them
-    ridge: float = 1e-10
+    # lag-difference directions have eigenvalues down to ~2e-11 (four pose lags): 1e-6 suppressed them
+    ridge: float = 1e-13
     shuffle: bool = True  # visit training trajectories (chunks) in a seeded random order each epoch
     # independent streams trained as one batch: trajectories are cut into contiguous chunks (each from a
     # fresh recurrent state, with the real n_y/n_u history) and every dead-zone step updates all networks
