@@ -3,6 +3,7 @@
     python bench/prediction_study.py window [--members hcdrnn mlp gru] [--epochs 3] [--fit 8]
     python bench/prediction_study.py chaos  [--epochs 3] [--seeds 0 1 2] [--fit 8]
     python bench/prediction_study.py shares
+    python bench/prediction_study.py arx
 
 ``window`` trains each member with each input window (pose lags n_y, force lags n_u, inputs own/all);
 ``chaos`` trains HCDRNN arrays with the annealer, with ``a`` fixed and with ``a ≡ 0`` over several
@@ -91,6 +92,22 @@ def train_and_score(label: str, model_cfg: dict, train_cfg: dict, data: Dataset,
     return row
 
 
+def arx_study(full: Dataset) -> int:
+    """No-model baselines and least-squares ARX at every window up to 4 lags, on the validation origins
+    (the plans Table 5b's window choice uses: seed 1)."""
+    fit, val = split_validation(full.split("train"), 0.2)
+    scale = planning.pose_spread(fit)
+    origins = planning.make_origins(val, full, 3, lags=4, seed=1)
+    rows = {kind: planning.score(planning.extrapolation_model(kind), origins, scale)
+            for kind in ("hold", "velocity", "acceleration")}
+    best, windows = planning.best_arx_window(fit, origins, scale)
+    rows.update({f"ARX {w}": v for w, v in sorted(windows.items())})
+    for label, v in rows.items():
+        print(json.dumps({"model": label, "best": label == f"ARX {best}",
+                          **{f"val_{k}": x.mean(-1).tolist() for k, x in v.items()}}), flush=True)
+    return 0
+
+
 def generator_study(full: Dataset, factors: list[float], feedback_bandwidth: float | None = None) -> int:
     """ARX models fitted on datasets whose excitation is scaled (same seed: the same paths, split and
     noise shapes), scored on the default dataset's validation origins."""
@@ -124,7 +141,7 @@ def generator_study(full: Dataset, factors: list[float], feedback_bandwidth: flo
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("study", choices=("window", "chaos", "shares", "generator"))
+    p.add_argument("study", choices=("arx", "window", "chaos", "shares", "generator"))
     p.add_argument("--noise-scale", type=float, nargs="+", default=[1.0, 3.0, 6.0],
                    help="generator: excitation amplitudes multiplied by these factors")
     p.add_argument("--feedback-bandwidth", type=float, default=None, help="generator: feedback bandwidth in Hz")
@@ -135,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--fit", type=int, default=None, help="fitted trajectories kept (default: all)")
     p.add_argument("--model", default="{}", help="JSON of extra [model] fields for every run")
+    p.add_argument("--train", default="{}", help="JSON of extra [train] fields for every run")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     full = load_dataset(args.data)
@@ -145,22 +163,25 @@ def main(argv: list[str] | None = None) -> int:
             recs = [r for r in full.split(split) if "forces_excitation" in r.extras]
             print(split, json.dumps(force_variance_shares(recs)))
         return 0
+    if args.study == "arx":
+        return arx_study(full)
     if args.study == "generator":
         return generator_study(full, args.noise_scale, args.feedback_bandwidth)
     data = subset(full, args.fit)
-    extra = json.loads(args.model)
+    extra, extra_train = json.loads(args.model), json.loads(args.train)
     if args.study == "window":
         for member in args.members:
             for label in args.windows:
                 n_y, n_u, inputs = WINDOWS[label]
                 model = {"member": member, "n_y": n_y, "n_u": n_u, "inputs": inputs, **extra}
-                train_and_score(f"{member} {label}", model, {"epochs": args.epochs, "seed": args.seeds[0]}, data, full)
+                train = {"epochs": args.epochs, "seed": args.seeds[0], **extra_train}
+                train_and_score(f"{member} {label}", model, train, data, full)
     else:
         for label, over in CHAOS.items():
             for seed in args.seeds:
                 over = {k: args.epochs if v == "{epochs}" else v for k, v in over.items()}
-                train_and_score(label, {"member": "hcdrnn", **extra}, {"epochs": args.epochs, "seed": seed, **over},
-                                data, full)
+                train_and_score(label, {"member": "hcdrnn", **extra},
+                                {"epochs": args.epochs, "seed": seed, **over, **extra_train}, data, full)
     return 0
 
 
