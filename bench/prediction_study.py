@@ -4,6 +4,7 @@
     python bench/prediction_study.py chaos  [--epochs 3] [--seeds 0 1 2] [--fit 8]
     python bench/prediction_study.py shares
     python bench/prediction_study.py arx
+    python bench/prediction_study.py skipfit [--ridge 1e-6 1e-10 1e-13]
 
 ``window`` trains each member with each input window (pose lags n_y, force lags n_u, inputs own/all);
 ``chaos`` trains HCDRNN arrays with the annealer, with ``a`` fixed and with ``a ≡ 0`` over several
@@ -108,6 +109,20 @@ def arx_study(full: Dataset) -> int:
     return 0
 
 
+def skip_fit_study(full: Dataset, ridges: list[float]) -> int:
+    """Arrays reduced to their skip term (networks' output zero), fitted with each ridge, on validation."""
+    fit, _ = split_validation(full.split("train"), 0.2)
+    for label in ("paper (2,3) own", "(3,4) all", "(4,4) all"):
+        n_y, n_u, inputs = WINDOWS[label]
+        for ridge in ridges:
+            torch.manual_seed(0)
+            model = build_model("predictor_array", n_y=n_y, n_u=n_u, inputs=inputs, output_init="zero")
+            prepare_array(model, fit, trajectory_windows(fit, model), ridge)
+            row = {"window": label, "ridge": ridge, **{f"val_{k}": v for k, v in val_scores(model.eval(), full).items()}}
+            print(json.dumps(row), flush=True)
+    return 0
+
+
 def generator_study(full: Dataset, factors: list[float], feedback_bandwidth: float | None = None) -> int:
     """ARX models fitted on datasets whose excitation is scaled (same seed: the same paths, split and
     noise shapes), scored on the default dataset's validation origins."""
@@ -141,7 +156,8 @@ def generator_study(full: Dataset, factors: list[float], feedback_bandwidth: flo
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("study", choices=("arx", "window", "chaos", "shares", "generator"))
+    p.add_argument("study", choices=("arx", "skipfit", "window", "chaos", "shares", "generator"))
+    p.add_argument("--ridge", type=float, nargs="+", default=[1e-6, 1e-10, 1e-13], help="skipfit: ridges")
     p.add_argument("--noise-scale", type=float, nargs="+", default=[1.0, 3.0, 6.0],
                    help="generator: excitation amplitudes multiplied by these factors")
     p.add_argument("--feedback-bandwidth", type=float, default=None, help="generator: feedback bandwidth in Hz")
@@ -165,6 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.study == "arx":
         return arx_study(full)
+    if args.study == "skipfit":
+        return skip_fit_study(full, args.ridge)
     if args.study == "generator":
         return generator_study(full, args.noise_scale, args.feedback_bandwidth)
     data = subset(full, args.fit)
