@@ -34,7 +34,7 @@ from hcdrnn.train.loop import stack_streams
 
 __all__ = [
     "Origins", "PLAN_FORCE_BOUNDS", "PLAN_RATE", "arx_model", "best_arx_window", "extrapolation_model",
-    "make_origins", "plant_model", "pose_spread", "random_plans", "score", "score_array",
+    "make_origins", "plant_model", "plant_rollout", "pose_spread", "random_plans", "score", "score_array",
 ]
 
 PLAN_FORCE_BOUNDS = (0.0, 16.0)  # N, the plant's leg-force bounds
