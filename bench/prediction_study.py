@@ -186,7 +186,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.study == "generator":
         return generator_study(full, args.noise_scale, args.feedback_bandwidth)
     data = subset(full, args.fit)
-    extra, extra_train = json.loads(args.model), json.loads(args.train)
+    extra = {"output_init": "zero", **json.loads(args.model)}  # as the proposed configs
+    extra_train = json.loads(args.train)
     if args.study == "window":
         for member in args.members:
             for label in args.windows:

@@ -343,7 +343,7 @@ CASES: dict[str, Case] = {
                                    ["unknown config keys/sections ['other'] in '{d}/section.toml'; valid sections"],
                                    lambda d: load_toml(d / "section.toml"), ConfigError),
     "config_unknown_train_key": Case("train", T("--model", "predictor_array", "--config", "{d}/train_key.toml"),
-                                     ["unknown config keys ['bogus'] in [train]; valid keys: ['chunk'"],
+                                     ["unknown config keys ['bogus'] in [train]; valid keys: ['anneal_epochs', 'chunk'"],
                                      _toml_then_resolve("train_key"), ConfigError),
     "config_unknown_model_key": Case("train", T("--model", "predictor_array", "--config", "{d}/model_key.toml"),
                                      ["unknown config keys ['no_such'] for model 'predictor_array'; valid keys"],

@@ -32,7 +32,6 @@ def small(name: str, **cfg) -> torch.nn.Module:
 
 
 def small_array(member: str, **cfg) -> PredictorArray:
-    cfg.setdefault("output_init", "random")  # the networks, not only the (unfitted, zero) skip term, act
     return build_model("predictor_array", member=member, member_options={"hidden": 4}, **cfg)
 
 
@@ -418,8 +417,8 @@ def test_fit_skip_resolves_the_lag_differences_and_zero_output_starts_at_it():
     recs = [type("R", (), {"pose": y[i].float(), "forces": u[i]})() for i in range(3)]
     mse = {}
     for ridge in (1e-13, 1e-6):
-        array = build_model("predictor_array", member="mlp", n_y=2, n_u=1, hp=1)
-        assert torch.all(array.member.w_out == 0) and torch.all(array.member.b_out == 0)  # output_init="zero"
+        array = build_model("predictor_array", member="mlp", n_y=2, n_u=1, hp=1, output_init="zero")
+        assert torch.all(array.member.w_out == 0) and torch.all(array.member.b_out == 0)
         w = trajectory_windows(recs, array)
         prepare_array(array, recs, w, ridge)
         mse[ridge] = float(evaluate(array, w).mean() / (array.target_scale**2).mean())  # in network units

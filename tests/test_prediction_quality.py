@@ -30,8 +30,10 @@ def results(tmp_path_factory):
     try:
         ds = generate_dataset(None, GeneratorConfig(trajectories=6, duration=4.0, paper_paths=False, seed=1), progress=False)
         out = tmp_path_factory.mktemp("quality")
-        # validation = 0: the array fits every training trajectory, as the ARX models below do
-        cfg = resolve_config("predictor_array", {"model": {}, "train": {"validation": 0.0}}, {"epochs": EPOCHS})
+        # validation = 0: the array fits every training trajectory, as the ARX models below do;
+        # output_init = "zero", as the proposed zoo configs (docs/prediction-study.md)
+        cfg = resolve_config("predictor_array", {"model": {"output_init": "zero"}, "train": {"validation": 0.0}},
+                             {"epochs": EPOCHS})
         run_training(cfg, ds, out / "run", progress=False)
         ckpt = load_checkpoint(out / "run" / "last.pt")
         array = build_from_checkpoint(ckpt)

@@ -203,7 +203,7 @@ def test_batched_evaluation_equals_per_trajectory(dataset):
     array, w = _tiny_setup(dataset)
     ref = evaluate(array, w, 1)
     for streams in (2, 3, 32):
-        torch.testing.assert_close(evaluate(array, w, streams), ref, rtol=1e-5, atol=1e-12)
+        torch.testing.assert_close(evaluate(array, w, streams), ref, rtol=5e-5, atol=1e-12)  # float32 sums
 
 
 def test_dead_zone_streams_with_lengths_match_equal_length_batch(dataset):

@@ -137,8 +137,9 @@ class PredictorArrayConfig(ModelConfig):
     normalisation: Literal["zscore", "minmax"] = "zscore"
     # the member networks' output weights (and output bias) at construction: "zero" starts the array
     # exactly at its skip term (the ARX; without skip, at the extrapolation), so the networks only add
-    # what they learn; "random" (the paper's init) adds the untrained networks' output on top [J]
-    output_init: Literal["random", "zero"] = "zero"
+    # what they learn (docs/prediction-study.md); "random" (the paper's init) adds the untrained
+    # networks' output on top [J]
+    output_init: Literal["random", "zero"] = "random"
 
     def validate(self) -> None:
         for name in ("n_outputs", "n_forces", "n_u", "n_y", "hp"):
@@ -173,8 +174,7 @@ class Cascade(NamedTuple):
 
 @register_model("predictor_array")
 @register_model(
-    "predictor_array_paper", member="hcdrnn_paper", inputs="own", target="absolute", skip=False, n_u=3, n_y=2, hp=3,
-    output_init="random",
+    "predictor_array_paper", member="hcdrnn_paper", inputs="own", target="absolute", skip=False, n_u=3, n_y=2, hp=3
 )
 class PredictorArray(nn.Module):
     """``H_p`` levels of ``n_outputs`` single-output networks predicting ``y(t+1) … y(t+H_p)``.
