@@ -43,9 +43,15 @@ class TrainConfig(ModelConfig):
     mu_0: float = 0.0
     t_a: float = 0.07
     eps: float = 0.01
+    # annealing budget: after epoch e, β >= e / anneal_epochs, so a reaches its end state (0) by this
+    # epoch whatever the error does; 0 = eq. (3) on the error alone (a stays near mu_max when the
+    # error has a floor)
+    anneal_epochs: int = 0
     # Adam (MLP/GRU members): one step per trajectory, loss = MSE in network units
     lr: float = 1e-3
-    ridge: float = 1e-6  # Tikhonov term of the skip fit (arrays with skip=True)
+    # Tikhonov term of the skip fit (arrays with skip=True), on the normalised Gram matrix; the
+    # lag-difference directions have eigenvalues down to ~2e-11 (four pose lags): 1e-6 suppressed them
+    ridge: float = 1e-13
     shuffle: bool = True  # visit training trajectories (chunks) in a seeded random order each epoch
     # independent streams trained as one batch: trajectories are cut into contiguous chunks (each from a
     # fresh recurrent state, with the real n_y/n_u history) and every dead-zone step updates all networks
@@ -58,6 +64,17 @@ class TrainConfig(ModelConfig):
     # divergence guard: training stops (DivergenceError) when any trainable weight exceeds this in
     # magnitude, or any loss, weight or MSE is NaN/inf; trained zoo weights stay below ~20; inf disables
     max_abs_weight: float = 1e4
+    # model selection: this fraction of the training trajectories (whole trajectories, chosen by
+    # hcdrnn.data.split_validation with validation_seed) is held out; best.pt is the epoch with the
+    # lowest validation MSE (the training MSE when there is no validation trajectory); the test split
+    # is only reported
+    validation: float = 0.2
+    validation_seed: int = 0
+    # early stopping: stop after this many epochs without a new best validation MSE (0 = never)
+    patience: int = 0
+    # the array as prepared (fitted normalisation and skip term, before any epoch) is the first
+    # candidate for best.pt (epoch 0), so training must beat it on validation to replace it
+    select_initial: bool = True
 
     def validate(self) -> None:
         if self.epochs < 0:
@@ -66,6 +83,12 @@ class TrainConfig(ModelConfig):
             raise ConfigError(f"TrainConfig.streams must be >= 1, got {self.streams}")
         if self.chunk < 0:
             raise ConfigError(f"TrainConfig.chunk must be >= 0 (0 = auto), got {self.chunk}")
+        if not 0.0 <= self.validation < 1.0:
+            raise ConfigError(f"TrainConfig.validation must be a fraction in [0, 1), got {self.validation}")
+        if self.anneal_epochs < 0:
+            raise ConfigError(f"TrainConfig.anneal_epochs must be >= 0 (0 = eq. 3 alone), got {self.anneal_epochs}")
+        if self.patience < 0:
+            raise ConfigError(f"TrainConfig.patience must be >= 0 (0 = no early stopping), got {self.patience}")
         if not self.max_abs_weight > 0.0:
             raise ConfigError(f"TrainConfig.max_abs_weight must be > 0 (inf disables the check), got {self.max_abs_weight}")
         for name in ("lr_out", "lr_in", "lr_ctx", "lr_delta", "delta_init", "lr", "ridge", "t_a", "eps"):
