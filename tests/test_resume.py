@@ -110,14 +110,22 @@ def assert_same_run(ref: Path, out: Path) -> None:
 
 # Hooks run in the child before training: each SIGKILLs the run at one point of epoch 2 that the test
 # names, so where the kill lands does not depend on the machine's speed. ``_kill_at`` wraps a module
-# function and kills on its ``nth`` matching call, before or after the call itself.
+# function and kills on its ``nth`` matching call during epoch 2 (epochs counted by ``train_epoch``
+# calls, so evaluations and checkpoints before the first epoch do not shift the count), before or
+# after the call itself.
 KILL_AT = """
 import importlib, os, signal
+import hcdrnn.train.loop as loop
+_epoch, _train_epoch = [0], loop.train_epoch
+def _counting(*args, **kwargs):
+    _epoch[0] += 1
+    return _train_epoch(*args, **kwargs)
+loop.train_epoch = _counting
 def _kill_at(module, name, nth, when="before", match=""):
     mod = importlib.import_module(module)
     orig, seen = getattr(mod, name), [0]
     def hooked(*args, **kwargs):
-        hit = match in str(args[0]) if args else not match
+        hit = _epoch[0] == 2 and (match in str(args[0]) if args else not match)
         seen[0] += hit
         if hit and seen[0] == nth and when == "before":
             os.kill(os.getpid(), signal.SIGKILL)
@@ -129,21 +137,11 @@ def _kill_at(module, name, nth, when="before", match=""):
 """
 
 KILL_POINTS = {
-    # the 3rd dead-zone time step of epoch 2 (epoch 1 counted by the epoch hook, then the steps)
-    "mid-training": KILL_AT + """
-import hcdrnn.train.loop as loop
-_epoch, _train_epoch = [0], loop.train_epoch
-def _counting(*args, **kwargs):
-    _epoch[0] += 1
-    if _epoch[0] == 2:
-        _kill_at("hcdrnn.optim.array", "dead_zone_array_step", 3)
-    return _train_epoch(*args, **kwargs)
-loop.train_epoch = _counting
-""",
-    "mid-evaluation": KILL_AT + '_kill_at("hcdrnn.train.loop", "evaluate", 4)',  # epoch 2's test MSE
-    "events-not-flushed": KILL_AT + '_kill_at("hcdrnn.train.loop", "_log_epoch", 2, "after")',
-    "before-last-pt": KILL_AT + '_kill_at("hcdrnn.train.loop", "save_checkpoint", 2, match="last.pt")',
-    "after-last-pt": KILL_AT + '_kill_at("hcdrnn.train.loop", "save_checkpoint", 2, "after", match="last.pt")',
+    "mid-training": KILL_AT + '_kill_at("hcdrnn.optim.array", "dead_zone_array_step", 3)',  # 3rd dead-zone step
+    "mid-evaluation": KILL_AT + '_kill_at("hcdrnn.train.loop", "evaluate", 2)',  # the epoch's 2nd evaluation
+    "events-not-flushed": KILL_AT + '_kill_at("hcdrnn.train.loop", "_log_epoch", 1, "after")',
+    "before-last-pt": KILL_AT + '_kill_at("hcdrnn.train.loop", "save_checkpoint", 1, match="last.pt")',
+    "after-last-pt": KILL_AT + '_kill_at("hcdrnn.train.loop", "save_checkpoint", 1, "after", match="last.pt")',
 }
 
 
