@@ -135,3 +135,19 @@ def test_shipped_hcdrnn_control_checkpoint_tracks_the_sinusoid():
                              stop_on_failure=True)
     assert result.failure is None and result.violations == 0
     assert iae(result)[0, :3].max() < 5e-4
+
+
+def test_figure5_traces_the_whole_run_and_marks_the_selected_epoch():
+    """best.pt holds the prepared array (epoch 0); the figure still shows every epoch of the run
+    (last.pt's history) and the selected epoch's own values."""
+    from hcdrnn.experiments.prediction import Trained, figure5
+
+    run = [{"epoch": e, "train_mse": 2.0 + e, "val_mse": 1.5 + e, "test_mse": 3.0 + e, "a": 4.0 / e} for e in (1, 2, 3)]
+    best = {"epoch": 0, "metrics": {"history": [], "train_mse": 1.0, "val_mse": 0.5, "test_mse": 2.0}}
+    fig = figure5(Trained("hcdrnn", best, None, run))
+    mse, chaos = fig.axes
+    traces = {ln.get_label(): list(ln.get_xdata()) for ln in mse.get_lines()}
+    assert traces["train"] == traces["validation"] == traces["test"] == [1, 2, 3]
+    stars = [list(ln.get_ydata()) for ln in mse.get_lines() if ln.get_marker() == "*"]
+    assert sorted(v for (v,) in stars) == [0.5, 1.0, 2.0]
+    assert [list(ln.get_xdata()) for ln in chaos.get_lines() if ln.get_marker() == "o"] == [[1, 2, 3]]

@@ -37,11 +37,13 @@ class Trained:
     """A loaded checkpoint and its model."""
 
     name: str
-    checkpoint: dict[str, Any]
+    checkpoint: dict[str, Any]  # best.pt: the selected epoch
     model: torch.nn.Module
+    run_history: list[dict[str, Any]] | None = None  # every epoch of the run (last.pt), when known
 
     @property
     def history(self) -> list[dict[str, Any]]:
+        """The epochs up to the selected one (best.pt's own history)."""
         return self.checkpoint["metrics"].get("history", [])
 
 
@@ -54,7 +56,9 @@ def load_zoo(checkpoint_dir: str | Path, names=ZOO) -> tuple[dict[str, Trained],
             missing.append(name)
             continue
         ckpt = load_checkpoint(path)
-        zoo[name] = Trained(name, ckpt, build_from_checkpoint(ckpt))
+        last = path.with_name("last.pt")
+        run = load_checkpoint(last)["metrics"].get("history", []) if last.exists() else None
+        zoo[name] = Trained(name, ckpt, build_from_checkpoint(ckpt), run)
     return zoo, missing
 
 
@@ -158,20 +162,26 @@ def table5_scores(zoo: dict[str, Trained], dataset: Dataset, *, validation: floa
 
 
 def figure5(trained: Trained):
-    """Traces of the training MSE and of the chaos parameter ``a`` over the epochs (the paper's Fig. 5)."""
+    """Traces of the MSE (train, validation, test) and of the chaos parameter ``a`` over every epoch of
+    the run (last.pt's history when known), with the epoch ``best.pt`` selected (the paper's Fig. 5)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    hist = trained.history
+    hist = trained.run_history if trained.run_history is not None else trained.history
     epochs = [h["epoch"] for h in hist]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
-    ax1.semilogy(epochs, [h["train_mse"] for h in hist], marker="o", label="train")
-    if all(h.get("test_mse") is not None for h in hist):
-        ax1.semilogy(epochs, [h["test_mse"] for h in hist], marker="s", label="test")
+    selected, chosen = int(trained.checkpoint["epoch"]), trained.checkpoint["metrics"]
+    for key, label, marker in (("train_mse", "train", "o"), ("val_mse", "validation", "^"), ("test_mse", "test", "s")):
+        if hist and all(h.get(key) is not None for h in hist):
+            (line,) = ax1.semilogy(epochs, [h[key] for h in hist], marker=marker, label=label)
+            if selected not in epochs and chosen.get(key) is not None:  # the prepared array, epoch 0
+                ax1.semilogy([selected], [chosen[key]], marker="*", ms=10, color=line.get_color())
+    for ax in (ax1, ax2):
+        ax.axvline(selected, color="0.5", ls="--", lw=0.8, label=f"best.pt (epoch {selected})")
     ax1.set(xlabel="epoch", ylabel="MSE (normalised)", title="(a) training MSE")
-    ax1.legend()
+    ax1.legend(fontsize=8)
     a = [h.get("a") for h in hist]
     ax2.plot(epochs, [float("nan") if v is None else v for v in a], marker="o", color="C3")
     ax2.set(xlabel="epoch", ylabel="a", title="(b) chaos parameter a (eq. 3)")
