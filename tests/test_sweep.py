@@ -13,6 +13,7 @@ import train
 from hcdrnn.data import GeneratorConfig, generate_dataset, save_dataset
 from hcdrnn.errors import ConfigError
 from hcdrnn.train import load_checkpoint
+from hcdrnn.train.config import load_toml
 from hcdrnn.train.sweep import expand_trials, load_sweep, run_sweep
 
 TINY = """
@@ -148,7 +149,11 @@ def test_random_sweep_is_reproducible_and_table1_expands(tmp_path):
     a, b = (expand_trials(load_sweep(sweep_file(tmp_path, text))) for _ in range(2))
     assert [t.id for t in a] == [t.id for t in b] and len(a) == 6
     assert all(2 <= t.params["model.member_options.hidden"] <= 9 and 1e-3 <= t.params["train.lr_out"] <= 0.1 for t in a)
-    table1 = expand_trials(load_sweep(Path(__file__).parents[1] / "configs" / "sweeps" / "table1.toml"))
+    configs = Path(__file__).parents[1] / "configs"
+    table1 = expand_trials(load_sweep(configs / "sweeps" / "table1.toml"))
     assert [t.id for t in table1[::3]] == ["hidden=7_seed0", "hidden=27_seed0", "hidden=43_seed0"]
-    assert {t.config["train"]["epochs"] for t in table1} == {8} and len(table1) == 9
+    base = load_toml(configs / "hcdrnn.toml")
+    for key in ("epochs", "patience", "anneal_epochs"):  # every trial inherits the base run's training
+        assert {t.config["train"][key] for t in table1} == {base["train"][key]}, key
+    assert {t.config["model"]["n_y"] for t in table1} == {base["model"]["n_y"]} and len(table1) == 9
     assert json.loads(json.dumps(table1[0].config))["model"]["member"] == "hcdrnn"
