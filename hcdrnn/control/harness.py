@@ -41,7 +41,7 @@ class Pulse:
             raise ConfigError(f"disturbance must end after it starts, got [{self.start}, {self.end})")
 
 
-PAPER_DISTURBANCE = Pulse(leg=2, amplitude=0.4, start=1.0, end=1.4)  # §3.3, link 2 [J, NOTES §6]
+PAPER_DISTURBANCE = Pulse(leg=2, amplitude=0.4, start=1.0, end=1.4)  # §3.3, link 2 [J, docs/paper.md §6]
 
 
 @dataclass(frozen=True)

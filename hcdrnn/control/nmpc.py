@@ -1,4 +1,4 @@
-"""NMPC through a differentiable predictor, eqs. (13)–(19) (NOTES §5), shaped like python-control's
+"""NMPC through a differentiable predictor, eqs. (13)–(19) (docs/paper.md §5), shaped like python-control's
 ``OptimalControlProblem``: :class:`NMPCProblem` holds the predictor, horizons, weights and constraints;
 :meth:`NMPCProblem.solve` returns an :class:`NMPCResult`; :class:`NMPCController` is the
 :class:`~hcdrnn.control.base.Controller` that the closed-loop harness runs.
@@ -12,8 +12,8 @@ the last planned input held beyond ``H_u`` (:meth:`NMPCProblem.expand`).
          + ρ₂ Σ_{j=0..H_u−1} ‖(u(t+j) − u(t+j−1)) / u_scale‖²          (u(t−1): the applied force)
          + ρ_y Σ_k ‖w(t+k) / y_scale‖²,   w = max(ŷ − y_max, 0) − max(y_min − ŷ, 0)
 
-Beyond ``H_u`` the held input adds no Δu. The last term is the soft output bound (eq. 26): the NOTES
-say the scheme cannot enforce it; predicted violations are also counted.
+Beyond ``H_u`` the held input adds no Δu. The last term is the soft output bound (eq. 26): as docs/paper.md §5
+says, the scheme cannot enforce it; predicted violations are also counted.
 
 **Why scaled units [J].** In SI units a 1 mm error costs 1e−6 while a 1 N force step costs 1, so
 ``ρ₂`` would swamp the tracking term; errors are weighed in mm (``y_scale = 1e−3``) and forces in N.
@@ -24,7 +24,7 @@ It relies on batch rows being independent and on predictors broadcasting extra l
 
 **Solvers.**
 
-* ``"paper"`` (eq. 19, NOTES §5): ``ΔU = η/(1 + ηρ₂) · (ρ₁ Jᵀ(R − Ŷ) − ρ_y Jᵀ w)`` in the scaled
+* ``"paper"`` (eq. 19, docs/paper.md §5): ``ΔU = η/(1 + ηρ₂) · (ρ₁ Jᵀ(R − Ŷ) − ρ_y Jᵀ w)`` in the scaled
   units (with no output-bound violation this is ``ηρ₁/(1 + ηρ₂) Jᵀ(R − Ŷ)``), ``K`` iterations (default 1,
   Algorithm 1), each projected. Its fixed point is a stationary point of the tracking (and bound)
   term alone: ``ρ₂`` only damps the step, it does not penalise Δu.
@@ -81,7 +81,7 @@ class NMPCResult:
 
 @dataclass
 class NMPCProblem:
-    """Predictor, horizons, weights and constraints of the NMPC (defaults: the paper, NOTES §5–6)."""
+    """Predictor, horizons, weights and constraints of the NMPC (defaults: the paper, docs/paper.md §5–6)."""
 
     predictor: Predictor
     hp: int = 3
@@ -103,7 +103,7 @@ class NMPCProblem:
     damping: float = 1e-9  # Levenberg–Marquardt λ (scaled units), tiny: ρ₂DᵀD already regularises [J]
     max_backtracks: int = 12
     # legs (1-based) whose force is not optimised but held at u(t−1): the paper's "link 1 only" ablation
-    # is fixed_forces=(2, 3, 4, 5, 6) (NOTES §6); empty: all six forces are decision variables
+    # is fixed_forces=(2, 3, 4, 5, 6) (docs/paper.md §6); empty: all six forces are decision variables
     fixed_forces: Sequence[int] = ()
     _bounds: dict = field(default_factory=dict, init=False, repr=False)
 

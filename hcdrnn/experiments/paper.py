@@ -1,6 +1,6 @@
 """Numbers the paper reports, for side-by-side comparison (never used to tune anything).
 
-OCR notes (NOTES.md §7): Table 1's 27-neuron MSE 9.65e-8 is probably 9.65e-5; Table 5's DRNN
+OCR notes (docs/paper.md §7): Table 1's 27-neuron MSE 9.65e-8 is probably 9.65e-5; Table 5's DRNN
 step-3 training MSE 9.10e-1 is probably 9.10e-3; Tables 2 and 4 lost their values in the OCR.
 """
 

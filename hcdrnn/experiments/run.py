@@ -87,7 +87,7 @@ def _prediction_stage(stage: str, zoo, dataset, out: Path) -> str:
                            "Table 1: hidden-layer size against training MSE and time (HCDRNN array)",
                            [units, "Training time: wall time to the best epoch on one CPU thread, training and "
                                    "evaluation included; the paper's time is MATLAB's, on unknown hardware.",
-                            "Paper: 27 neurons shows 9.65e-8, probably a typo for 9.65e-5 (NOTES.md §7)."])
+                            "Paper: 27 neurons shows 9.65e-8, probably a typo for 9.65e-5 (docs/paper.md §7)."])
     if stage == "table2":
         return write_table(out, "table2", prediction.table2(zoo, dataset),
                            "Table 2: k-step-ahead MSE on the sinusoidal path (27)",
@@ -95,7 +95,7 @@ def _prediction_stage(stage: str, zoo, dataset, out: Path) -> str:
     if stage == "table5":
         text = write_table(out, "table5", prediction.table5(zoo, dataset),
                            "Table 5: DRNN against HCDRNN (train and test), with the MLP and GRU baselines",
-                           [units, "Paper: DRNN step-3 training MSE 9.10e-1 is probably 9.10e-3 (NOTES.md §7). "
+                           [units, "Paper: DRNN step-3 training MSE 9.10e-1 is probably 9.10e-3 (docs/paper.md §7). "
                                    "The paper's normalisation is unknown, so its values are not in our units."])
         return text + "\n" + write_table(
             out, "table5_scores", prediction.table5_scores(zoo, dataset),

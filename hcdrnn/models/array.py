@@ -1,4 +1,4 @@
-"""The hierarchical array of ``H_p × n_outputs`` predictors (Remark 3, Fig. 4, NOTES §4).
+"""The hierarchical array of ``H_p × n_outputs`` predictors (Remark 3, Fig. 4, docs/paper.md §4).
 
 Network ``(k, j)`` (step ``k = 1..H_p``, pose coordinate ``j``) predicts ``y_j(t+k)`` from
 
@@ -10,7 +10,7 @@ part holds all ``n_forces`` forces, force-major as in eq. (23); the pose part is
 
 * ``"own"`` (paper literal): only coordinate ``j``'s own lags, ``m = n_forces·n_u + n_y`` (20);
 * ``"all"``: the lags of all pose coordinates, ``m = n_forces·n_u + n_outputs·n_y`` (30), which lets
-  the x network see pitch and the y network see roll (NOTES §4 measured a 14–35× gain on x, y).
+  the x network see pitch and the y network see roll (docs/prediction-study.md §3 measures the gain).
 
 All ``H_p × n_outputs`` networks live in one member stack (any registry model of kind ``"network"``,
 ``G = H_p·n_outputs``, group ``g = (k-1)·n_outputs + j``). The cascade runs the ``H_p`` levels in
@@ -116,7 +116,7 @@ def make_windows(pose: Tensor, forces: Tensor, n_u: int, n_y: int, hp: int) -> W
 
 @dataclass(kw_only=True)
 class PredictorArrayConfig(ModelConfig):
-    """Config of a :class:`PredictorArray` (NOTES §4)."""
+    """Config of a :class:`PredictorArray` (docs/paper.md §4)."""
 
     member: str = "hcdrnn"  # registry name (kind "network") of the member networks
     # member config overrides, e.g. {"hidden": 7, "context": 2}; the array sets groups and n_inputs
@@ -126,7 +126,7 @@ class PredictorArrayConfig(ModelConfig):
     n_u: int = 3  # force lags (eq. 12), paper value
     n_y: int = 2  # pose lags (eq. 12), paper value
     hp: int = 3  # prediction horizon H_p, paper value
-    # pose lags each network sees: its own (paper) or those of all outputs (NOTES §4)
+    # pose lags each network sees: its own (paper) or those of all outputs (docs/paper.md §4)
     inputs: Literal["own", "all"] = "own"
     # predict the pose (paper) or the residual of an extrapolation [J]
     target: Literal["absolute", "increment"] = "increment"

@@ -34,7 +34,7 @@ class MLPConfig(ModelConfig):
     """Config of a stack of NARX MLPs."""
 
     groups: int = 1  # number of independent networks (G)
-    n_inputs: int = 20  # m, the NARX input size (NOTES §4)
+    n_inputs: int = 20  # m, the NARX input size (docs/paper.md §4)
     hidden: int = 32  # width of each hidden layer
     layers: int = 2  # number of tanh hidden layers
     bias: bool = True  # biases in every layer
@@ -97,7 +97,7 @@ class GRUConfig(ModelConfig):
     """Config of a stack of GRUs on NARX inputs."""
 
     groups: int = 1  # number of independent networks (G)
-    n_inputs: int = 20  # m, the NARX input size (NOTES §4)
+    n_inputs: int = 20  # m, the NARX input size (docs/paper.md §4)
     hidden: int = 16  # GRU hidden size
     bias: bool = True  # gate and output biases
 

@@ -1,4 +1,4 @@
-"""Diagonal recurrent networks: the DRNN and the hyper-chaotic HCDRNN of the paper (eq. 2, NOTES §1).
+"""Diagonal recurrent networks: the DRNN and the hyper-chaotic HCDRNN of the paper (eq. 2, docs/paper.md §1).
 
 Each module holds a *stack* of ``G`` independent single-output networks (weights with a leading group
 axis), so the ``H_p × 6`` networks of a :class:`~hcdrnn.models.array.PredictorArray` run as one
@@ -70,12 +70,12 @@ class HCDRNNState(NamedTuple):
 
 @dataclass(kw_only=True)
 class DRNNConfig(ModelConfig):
-    """Config of a stack of DRNNs (NOTES §1)."""
+    """Config of a stack of DRNNs (docs/paper.md §1)."""
 
     groups: int = 1  # number of independent networks in the stack (G)
-    n_inputs: int = 20  # m; 6·n_u + n_y = 20 for the paper's NARX inputs (NOTES §4)
+    n_inputs: int = 20  # m; 6·n_u + n_y = 20 for the paper's NARX inputs (docs/paper.md §4)
     hidden: int = 7  # n, hidden neurons; the paper's choice (Table 1)
-    context: int = 2  # v, context depth; not given in the paper [J, NOTES §1]
+    context: int = 2  # v, context depth; not given in the paper [J, docs/paper.md §1]
     bias: bool = False  # hidden and output biases; none are printed in eq. (2) [J]
 
     def validate(self) -> None:
@@ -86,7 +86,7 @@ class DRNNConfig(ModelConfig):
 
 @dataclass(kw_only=True)
 class HCDRNNConfig(DRNNConfig):
-    """Config of a stack of HCDRNNs: a DRNN plus a per-neuron logistic map (NOTES §1, §2)."""
+    """Config of a stack of HCDRNNs: a DRNN plus a per-neuron logistic map (docs/paper.md §1, §2)."""
 
     zeta: float = 4.0  # ζ, logistic-map gain; chaotic only for ζ > 3.57 [J]
     chaos: float = 4.0  # initial a; the annealer starts at μ_max = 4 and drives it to 0 (eq. 3)

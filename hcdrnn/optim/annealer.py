@@ -1,4 +1,4 @@
-"""Annealing of the chaos parameter ``a`` (eq. 3 as read in NOTES §2).
+"""Annealing of the chaos parameter ``a`` (eq. 3 as read in docs/paper.md §2).
 
 Once per epoch, from the mean absolute training error ``ē`` of the epoch:
 

@@ -3,7 +3,7 @@
 One time step runs the cascade once (``H_p`` levels, each a batched call of ``n_outputs`` networks),
 forms the error of every one of the ``G = H_p·n_outputs`` networks and applies one
 :func:`~hcdrnn.optim.dead_zone_update` to all of them. Network ``k`` is fed the predictions of
-networks ``1..k-1`` (NOTES §4 [J]) unless ``teacher_forcing`` is set. The skip weights are not
+networks ``1..k-1`` (docs/paper.md §4 [J]) unless ``teacher_forcing`` is set. The skip weights are not
 touched (fit them first with :meth:`~hcdrnn.models.PredictorArray.fit_skip`); the member networks
 learn what the skip term leaves.
 """

@@ -1,4 +1,4 @@
-"""Robust adaptive dead-zone learning of DRNN/HCDRNN stacks (eqs. 6–11 as read in NOTES §3).
+"""Robust adaptive dead-zone learning of DRNN/HCDRNN stacks (eqs. 6–11 as read in docs/paper.md §3).
 
 Per network, with error ``e = e_p = y − ŷ``, hidden output ``γ``, ``F' = 1 − γ²``,
 ``φ = W^o ∘ F'``, ``F'_min = max(min_j F'_j, 1e-6)``, input ``X`` and context ``Γ_i = Γ_i(t-1)``:
@@ -10,7 +10,7 @@ Per network, with error ``e = e_p = y − ŷ``, hidden output ``γ``, ``F' = 1 �
 * context, neuron ``i`` (if ``|e| > Δ^D_i``):
   ``W^D_i += 2μ_D F'_min e φ_i Γ_iᵀ / (1 + φ_i²‖Γ_i‖²)``;  ``Δ^D_i += 2μ_Δ F'_min |e| / (same)``
 
-Every denominator is ``1 + (a square) ≥ 1`` (the paper's ``1 − …`` can vanish, NOTES §3), so the
+Every denominator is ``1 + (a square) ≥ 1`` (the paper's ``1 − …`` can vanish, docs/paper.md §3), so the
 rules never divide by zero; an empty batch (``B = 0``) leaves everything unchanged instead of taking
 the mean of nothing. All three layers use the weights from before the step. Gradients are
 one-step: Γ is treated as a constant.
@@ -39,7 +39,7 @@ from hcdrnn.models.drnn import DRNN, DRNNState
 
 __all__ = ["DeadZone", "DeadZoneDeltas", "DeadZoneTrace", "DeadZoneWeights", "dead_zone_params", "dead_zone_update"]
 
-F_PRIME_FLOOR = 1e-6  # lower bound of F'_min (NOTES §3); the paper requires F'_min ≠ 0
+F_PRIME_FLOOR = 1e-6  # lower bound of F'_min (docs/paper.md §3); the paper requires F'_min ≠ 0
 
 
 class DeadZoneWeights(NamedTuple):
@@ -55,7 +55,7 @@ class DeadZoneDeltas(NamedTuple):
 
     out: Tensor  # (G,) Δ^o
     inp: Tensor  # (G,) Δ^I
-    ctx: Tensor  # (G, n) Δ^D, one per neuron [J, NOTES §3]
+    ctx: Tensor  # (G, n) Δ^D, one per neuron [J, docs/paper.md §3]
 
 
 class DeadZoneTrace(NamedTuple):
@@ -139,7 +139,7 @@ def _check_rate(name: str, value: float) -> None:
 
 
 class DeadZone(torch.optim.Optimizer):
-    """Robust adaptive dead-zone learning (NOTES §3) as a ``torch.optim.Optimizer``.
+    """Robust adaptive dead-zone learning (docs/paper.md §3) as a ``torch.optim.Optimizer``.
 
     Parameters
     ----------
@@ -151,7 +151,7 @@ class DeadZone(torch.optim.Optimizer):
         μ_o, μ_I, μ_D, the paper's 0.01.
     lr_delta
         μ_Δ, growth rate of the dead zones; far below μ, or the zones grow to O(1) within an epoch and
-        learning stops (NOTES §3) [J].
+        learning stops (docs/paper.md §3) [J].
     delta_init
         Initial Δ^o, Δ^I and every Δ^D_i: small and positive, not random [J].
 

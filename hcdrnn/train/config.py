@@ -31,7 +31,7 @@ class TrainConfig(ModelConfig):
     epochs: int = 10
     seed: int = 0
     device: Literal["cpu", "cuda"] = "cpu"
-    # dead-zone rates (DRNN/HCDRNN members); the paper's μ = 0.01 and NOTES' μ_Δ, Δ(0)
+    # dead-zone rates (DRNN/HCDRNN members); the paper's μ = 0.01 and μ_Δ, Δ(0) of docs/paper.md §3
     lr_out: float = 0.01
     lr_in: float = 0.01
     lr_ctx: float = 0.01
