@@ -29,7 +29,7 @@ from hcdrnn.data.dataset import Dataset, TrajectoryRecord
 from hcdrnn.errors import ConfigError
 from hcdrnn.models.array import EXTRAPOLATION, PredictorArray, make_windows
 from hcdrnn.plant.params import StewartParams
-from hcdrnn.plant.simulate import rk4_step
+from hcdrnn.plant.simulate import simulate
 from hcdrnn.train.loop import stack_streams
 
 __all__ = [
@@ -76,11 +76,7 @@ def random_plans(last_force: Tensor, hp: int, generator: torch.Generator, *, rat
 
 def plant_rollout(params: StewartParams, dt: float, substeps: int, q: Tensor, qd: Tensor, forces: Tensor) -> Tensor:
     """Poses ``(N, H, 6)`` of the plant driven from ``(q, q̇)`` by ``forces (N, H, 6)``, held per sample."""
-    out = []
-    for k in range(forces.shape[1]):
-        q, qd = rk4_step(q, qd, forces[:, k], dt, params, substeps=substeps)
-        out.append(q)
-    return torch.stack(out, dim=1)
+    return simulate(q, qd, forces, dt, params, substeps=substeps, check=False).pose[:, 1:]
 
 
 def make_origins(records: Sequence[TrajectoryRecord], dataset: Dataset, hp: int, *, lags: int = 4,
@@ -89,7 +85,7 @@ def make_origins(records: Sequence[TrajectoryRecord], dataset: Dataset, hp: int,
     if lags < 1 or hp < 1:
         raise ConfigError(f"make_origins needs lags, hp >= 1, got {lags}, {hp}")
     substeps = int(dataset.generator.get("config", {}).get("substeps", 2))
-    parts: dict[str, list[Tensor]] = {k: [] for k in ("pose_hist", "force_hist", "pose_dot", "forces", "target", "q")}
+    parts: dict[str, list[Tensor]] = {k: [] for k in ("pose_hist", "force_hist", "pose_dot", "forces", "target")}
     counts = []
     for rec in records:
         pose, forces = torch.as_tensor(rec.pose, dtype=torch.float64), torch.as_tensor(rec.forces, dtype=torch.float64)
@@ -105,7 +101,7 @@ def make_origins(records: Sequence[TrajectoryRecord], dataset: Dataset, hp: int,
         parts["target"].append(span(pose, 1, hp))
     if not sum(counts):
         raise ConfigError(f"no trajectory is long enough for lags={lags}, hp={hp}")
-    cat = {k: torch.cat(v) for k, v in parts.items() if v}
+    cat = {k: torch.cat(v) for k, v in parts.items()}
     last = cat["force_hist"][:, -1] if lags > 1 else cat["forces"][:, 0]
     plan = random_plans(last, hp, torch.Generator().manual_seed(seed))
     q = cat["pose_hist"][:, -1]

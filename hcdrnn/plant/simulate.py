@@ -71,17 +71,24 @@ def check_state(q: torch.Tensor, qd: torch.Tensor, params: StewartParams, step: 
         raise SimulationError(f"at step {step}: {exc}") from exc
 
 
+def _state_faults(q: torch.Tensor, qd: torch.Tensor, params: StewartParams | PlantBatch):
+    """``(finite (...), legs_bad (..., 6), length (..., 6))`` of states ``q``, ``qd`` (..., 6): the
+    checks of :func:`check_state`, vectorised (non-finite rows measured at the zero pose)."""
+    finite = torch.isfinite(q).all(-1) & torch.isfinite(qd).all(-1)
+    length = inverse_kinematics(torch.where(finite[..., None], q, torch.zeros((), dtype=q.dtype)), params)[0]
+    legs_bad = ~torch.isfinite(length)
+    if params.leg_length_min is not None:
+        legs_bad |= length < params.leg_length_min
+    if params.leg_length_max is not None:
+        legs_bad |= length > params.leg_length_max
+    return finite, legs_bad, length
+
+
 def first_failed_step(q: torch.Tensor, qd: torch.Tensor, params: StewartParams) -> int | None:
     """The first sample ``k`` of the states ``q``, ``qd`` (B, T, 6) that :func:`check_state` would
     reject in any row (None: all pass); one vectorised check instead of one per step."""
-    finite = torch.isfinite(q).all(-1) & torch.isfinite(qd).all(-1)  # (B, T)
-    length = inverse_kinematics(torch.where(finite[..., None], q, torch.zeros((), dtype=q.dtype)), params)[0]
-    ok = finite & torch.isfinite(length).all(-1)
-    if params.leg_length_min is not None:
-        ok &= (length >= params.leg_length_min).all(-1)
-    if params.leg_length_max is not None:
-        ok &= (length <= params.leg_length_max).all(-1)
-    bad = (~ok).any(0)  # (T,)
+    finite, legs_bad, _ = _state_faults(q, qd, params)
+    bad = (~finite | legs_bad.any(-1)).any(0)  # (T,)
     return int(bad.nonzero()[0]) if bool(bad.any()) else None
 
 
@@ -91,14 +98,8 @@ def failed_rows(q: torch.Tensor, qd: torch.Tensor, params: StewartParams | Plant
     ``{row: reason}``, empty when every row is finite with its legs inside their length limits (the
     per-row form of :func:`check_state`, for runs that carry on with the other rows).
     """
-    finite = torch.isfinite(q).all(-1) & torch.isfinite(qd).all(-1)
-    length = inverse_kinematics(torch.where(finite[:, None], q, torch.zeros((), dtype=q.dtype)), params)[0]
+    finite, legs_bad, length = _state_faults(q, qd, params)
     lo, hi = params.leg_length_min, params.leg_length_max
-    legs_bad = ~torch.isfinite(length)
-    if lo is not None:
-        legs_bad |= length < lo
-    if hi is not None:
-        legs_bad |= length > hi
     bad = ~finite | legs_bad.any(-1)
     if not bool(bad.any()):
         return {}
