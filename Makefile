@@ -27,8 +27,13 @@ demo: data/stewart.h5
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# The CPU kernels the dataset is computed with are pinned (ATen's vector code, MKL's code path): by
+# default both follow the instruction set of the machine, and an AVX-512 machine generates a dataset
+# that differs in the last bits from an AVX2 one (another fingerprint; docs/reliability.md).
+REPRODUCIBLE := ATEN_CPU_CAPABILITY=avx2 MKL_CBWR=AVX2
+
 data/stewart.h5: $(STAMP)
-	$(BIN)/python -m hcdrnn.data generate --out data/stewart.h5
+	$(REPRODUCIBLE) $(BIN)/python -m hcdrnn.data generate --out data/stewart.h5
 
 # Retrain the shipped model zoo (configs/<name>.toml -> checkpoints/<name>/, TensorBoard in runs/<name>).
 checkpoints: data/stewart.h5
