@@ -110,6 +110,8 @@ def main(argv=None) -> int:
     p.add_argument("--preview", type=int, default=tracking.PATH_PREVIEW)
     p.add_argument("--array-state", choices=("carry", "initial"), default=tracking.ARRAY_STATE)
     p.add_argument("--disturbance-gain", type=float, default=tracking.DISTURBANCE_GAIN)
+    p.add_argument("--checkpoints", default="checkpoints", help="folder holding the control zoo (*_hp10)")
+    p.add_argument("--arx-lags", nargs=2, type=int, default=tracking.ARX_LAGS, metavar=("N_Y", "N_U"))
     p.add_argument("--disturbance-profile", choices=("integrating", "constant"), default="integrating")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -119,8 +121,8 @@ def main(argv=None) -> int:
         p.error(f"unknown experiment(s) {unknown}; choose from {list(known)}")
     grid = [(None, None)] if args.hp is None else [(hp, hu) for hp in args.hp for hu in args.hu if hu <= hp]
     rows = study(args.controllers, [known[e] for e in args.experiments], grid, args.prehistory, args.preview,
-                 array_state=args.array_state, disturbance_gain=args.disturbance_gain,
-                 disturbance_profile=args.disturbance_profile)
+                 checkpoints=args.checkpoints, array_state=args.array_state, disturbance_gain=args.disturbance_gain,
+                 disturbance_profile=args.disturbance_profile, arx_lags=tuple(args.arx_lags))
     cols = ["controller", "H_p", "H_u", "experiment", "IAE", "IAE start", "IAE steady", "effort", "max |dF|",
             "sign flips", "solve ms", "fallbacks", "violations", "failure"]
     print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))

@@ -323,3 +323,19 @@ def test_study_force_statistics():
     assert stats["effort"] == pytest.approx(5 / 4)
     assert stats["max |dF|"] == 2.0
     assert stats["sign flips"] == pytest.approx(2 / 18)  # zero steps on legs 2–6 never count as a reversal
+
+
+@pytest.mark.parametrize("lags", [(2, 3), (3, 4)])
+def test_arx_mpc_uses_the_configured_window_fitted_on_the_training_split(lags):
+    from hcdrnn.control.predictors import fit_arx
+    from hcdrnn.data import GeneratorConfig, generate_dataset
+
+    ds = generate_dataset(None, GeneratorConfig(trajectories=3, duration=0.6, paper_paths=False), progress=False)
+    setup = tracking.NMPCSetup(arx_lags=lags, prehistory=0)
+    make = tracking.controller_factories(PLANT, {}, ds, setup=setup)["Linear MPC (ARX)"]
+    u0 = inverse_dynamics(*(torch.tensor([v], dtype=D) for v in (HOME_POSE, [0.0] * 6, [0.0] * 6)), PLANT)
+    model = make(u0).problem.predictor
+    assert (model.n_y, model.n_u) == lags
+    ref = fit_arx([(torch.as_tensor(r.pose), torch.as_tensor(r.forces)) for r in ds.split("train")], *lags)
+    torch.testing.assert_close(model.A, torch.stack(list(ref.A)), rtol=0, atol=0)
+    torch.testing.assert_close(model.B, torch.stack(list(ref.B)), rtol=0, atol=0)

@@ -96,6 +96,10 @@ ARRAY_STATE = "initial"
 # (10, 5) κ = 0.3 cuts the IAE 10× (ARX) and 5× (HCDRNN) with 2–3 % of force steps changing sign;
 # κ = 0.5 gains ≤ 8 % more at 7–18 % sign changes; κ = 1 (the plain d(t)) chatters, 64–75 %, 7–8 N.
 DISTURBANCE_GAIN = 0.3
+# (n_y, n_u) of the ARX-MPC's model and of the control arrays (configs/*_hp10.toml) [J]: on the tuning
+# paths at (10, 5), κ = 0.3, the ARX-MPC errs 1.33e-6 m at (3, 4), 1.42e-6 at (4, 4), 6.4e-6 at (2, 3);
+# with the 0.3 N pulse 2.63e-6, 5.37e-6 (effort 0.79 N), 6.82e-6 (docs/nmpc-formulation.md §7).
+ARX_LAGS = (3, 4)
 STEP_REFERENCE_SMOOTHING = 0.9  # α of the reference trajectory in the step_smoothed ablation [J]
 PLANT_SUBSTEPS = 1  # RK4 steps per sample of the simulated plant [J]
 ORACLE_SUBSTEPS = PLANT_SUBSTEPS  # and inside the oracle's predictor: it predicts the plant exactly
@@ -188,6 +192,7 @@ class NMPCSetup:
     array_state: str = ARRAY_STATE  # ArrayPredictor(state=…): "carry" or "initial"
     disturbance_gain: float = DISTURBANCE_GAIN  # κ of the offset-free estimate (0: off)
     disturbance_profile: str = "integrating"
+    arx_lags: tuple[int, int] = ARX_LAGS  # (n_y, n_u) of the ARX-MPC's model
 
     def __post_init__(self) -> None:
         for name, hz in self.horizons.items():
@@ -255,7 +260,7 @@ def controller_factories(plant: StewartParams, models: dict[str, torch.nn.Module
     if dataset is not None:  # fitted on first use only, then shared by every run
         train = functools.cache(lambda: [(torch.as_tensor(r.pose), torch.as_tensor(r.forces))
                                          for r in dataset.split("train")])
-        arx = functools.cache(lambda: fit_arx(train()))
+        arx = functools.cache(lambda: fit_arx(train(), *setup.arx_lags))
         fuzzy = functools.cache(lambda: fit_ts_fuzzy(train()))
         out["Linear MPC (ARX)"] = nmpc("Linear MPC (ARX)", lambda hp: LinearPredictor(arx().A, arx().B, arx().c, hp=hp))
         out["Fuzzy NMPC (TS)"] = nmpc("Fuzzy NMPC (TS)", lambda hp: HistoryModelPredictor(
