@@ -105,6 +105,7 @@ class NMPCProblem:
     # legs (1-based) whose force is not optimised but held at u(t−1): the paper's "link 1 only" ablation
     # is fixed_forces=(2, 3, 4, 5, 6) (docs/paper.md §6); empty: all six forces are decision variables
     fixed_forces: Sequence[int] = ()
+    fast: bool = True  # Ŷ and ∂Ŷ/∂U through the predictor's fast path where it has one (else autograd)
     _bounds: dict = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -133,6 +134,7 @@ class NMPCProblem:
         self.fixed_forces = tuple(fixed)
         b["free"] = torch.ones(6, dtype=torch.bool)
         b["free"][[leg - 1 for leg in fixed]] = False
+        b["seed"] = self.expand(torch.eye(self.hu * 6, dtype=dtype).reshape(-1, self.hu, 6)).flatten(1).T.numpy()  # ∂F/∂U
         self._bounds = b
 
     # ------------------------------------------------------------------------------ pieces
@@ -181,6 +183,21 @@ class NMPCProblem:
             (g,) = torch.autograd.grad((Y * select).sum(), reps, allow_unused=True)
         g = torch.zeros_like(reps) if g is None else g
         return Y[0].detach().reshape(batch, self.hp, 6), g.reshape(n_out, batch, -1).permute(1, 0, 2)
+
+    def linearise(self, U: Tensor, jacobian: bool = True) -> tuple[Tensor, Tensor | None]:
+        """``Ŷ (..., B, H_p, 6)`` and ``∂Ŷ/∂U (B, H_p·6, H_u·6)`` (``jacobian=False``: None), through the
+        predictor's fast path (``linearise``, :mod:`hcdrnn.control.sensitivity`) where it has one and
+        ``fast`` is set, else by autograd (:meth:`jacobian`, the reference) and :meth:`predict`."""
+        out = None
+        if self.fast and callable(getattr(self.predictor, "linearise", None)):
+            seed = self._bounds["seed"] if jacobian else None
+            out = self.predictor.linearise(self.expand(U).detach().numpy(), seed)
+        if out is not None:
+            return torch.from_numpy(out[0]), None if out[1] is None else torch.from_numpy(out[1])
+        if jacobian:
+            return self.jacobian(U)
+        with torch.no_grad():
+            return self.predict(U), None
 
     def residuals(self, U: Tensor, Y: Tensor, R: Tensor, u_prev: Tensor) -> tuple[Tensor, Tensor]:
         """Residual vector ``r`` (B, m) with ``J = ‖r‖²``, and the active output-bound mask (B, H_p·6)."""
@@ -239,7 +256,7 @@ class NMPCProblem:
         b = self._bounds
         converged = torch.zeros(U.shape[0], dtype=torch.bool)
         for it in range(1, self.iterations + 1):
-            Y, jac = self.jacobian(U)
+            Y, jac = self.linearise(U)
             e = ((R - Y) / self.y_scale).flatten(1)  # (B, n_out), scaled
             w = ((torch.relu(Y - b["y_max"]) - torch.relu(b["y_min"] - Y)) / self.y_scale).flatten(1)
             js = jac * (self.u_scale / self.y_scale)  # ∂(Ŷ/y_scale)/∂(U/u_scale)
@@ -249,8 +266,7 @@ class NMPCProblem:
             U = new
             if bool(converged.all()):
                 break
-        with torch.no_grad():
-            Y = self.predict(U)
+        Y = self.linearise(U, jacobian=False)[0]
         return U, Y, it, converged
 
     def _least_squares(self, A: Tensor, r: Tensor) -> Tensor:
@@ -353,7 +369,7 @@ class NMPCProblem:
         converged = torch.zeros(batch, dtype=torch.bool)
         Y = None
         for it in range(1, self.iterations + 1):
-            Y, jac = self.jacobian(U)
+            Y, jac = self.linearise(U)
             r, active = self.residuals(U, Y, R, u_prev)
             cost0 = r.square().sum(1)  # (B,)
             A = self._residual_jacobian(jac, active)  # (B, m, n)
@@ -368,16 +384,14 @@ class NMPCProblem:
             # backtracks, if needed, all in one batched predictor call (rows are independent, and a batch of
             # candidates costs about as much as one); the acceptance logic is the sequential one.
             alphas = [0.5**i for i in range(self.max_backtracks + 1)]
-            cands, preds = [self.project(U + delta, u_prev)], [None]
-            with torch.no_grad():
-                preds[0] = self.predict(cands[0])
+            cands = [self.project(U + delta, u_prev)]
+            preds = [self.linearise(cands[0], jacobian=False)[0]]
             for i, alpha in enumerate(alphas):
                 if i == 1:  # the full step did not settle every row: evaluate all the backtracks at once
                     rest = torch.stack([U + a * delta for a in alphas[1:]])  # (K, B, H_u, 6)
                     rest = self.project(rest.reshape(-1, *U.shape[1:]), u_prev.repeat(len(alphas) - 1, 1))
                     rest = rest.reshape(len(alphas) - 1, *U.shape)
-                    with torch.no_grad():
-                        Yr = self.predict(rest)
+                    Yr = self.linearise(rest, jacobian=False)[0]
                     cands += list(rest.unbind(0))
                     preds += list(Yr.unbind(0))
                 cand, Yc = cands[i], preds[i]

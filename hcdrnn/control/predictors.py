@@ -31,11 +31,13 @@ import copy
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
+import numpy as np
 import torch
 from torch import Tensor
 from torch.utils._pytree import tree_flatten, tree_map, tree_unflatten
 
 from hcdrnn.control.base import Measurement
+from hcdrnn.control.sensitivity import AffineMap, ArrayLinearisation, cached, context_key, module_version, supported_member
 from hcdrnn.errors import ConfigError
 from hcdrnn.plant.params import StewartParams
 from hcdrnn.plant.simulate import check_dt, rk4_step
@@ -65,6 +67,11 @@ class Predictor(Protocol):
 
     def commit(self, forces: Tensor) -> None:
         """The plan ``U (B, H_p, 6)`` whose first row is applied at ``t`` (row 0 may be saturated later)."""
+
+    # Optional, the NMPC's fast path (hcdrnn.control.sensitivity): ``linearise(forces, seed=None)`` with
+    # NumPy ``forces (..., B, H_p, 6)`` returns ``(Ŷ, ∂Ŷ/∂F · seed)`` as NumPy arrays (the Jacobian None
+    # without a seed), the same numbers as ``predict`` and its autograd Jacobian to rounding, or None
+    # where the predictor has no fast path in its current set-up; the NMPC then uses autograd.
 
 
 # --------------------------------------------------------------------------------- helpers
@@ -194,6 +201,20 @@ class ArrayPredictor(_HistoryPredictor):
         dtype = own if dtype is None else dtype
         self.array = array if dtype == own else copy.deepcopy(array).to(dtype)
         super().__init__(hp, cfg.n_u, cfg.n_y, dtype)
+        # the fast path, built here so that the first control step does not pay for it
+        self._sensitivity = ArrayLinearisation(self.array, hp) if supported_member(self.array.member) else None
+
+    def linearise(self, forces: np.ndarray, seed: np.ndarray | None = None) -> tuple[np.ndarray, Any] | None:
+        """``Ŷ`` and ``∂Ŷ/∂F · seed`` by forward sensitivities (:class:`~hcdrnn.control.sensitivity.ArrayLinearisation`),
+        from the current context (either ``state`` mode); None for a member type without a fast path."""
+        lin = self._sensitivity
+        if lin is None:
+            return None
+        if lin.version != module_version(self.array):  # the array was modified in place since: rebuild
+            lin = self._sensitivity = ArrayLinearisation(self.array, self.hp)
+        ctx = cached(self, (lin, *context_key(self.pose_hist, self.force_hist, self.state)),
+                     lambda: lin.context(self.pose_hist, self.force_hist, self.state))
+        return lin(ctx, forces, seed)
 
     def _levels(self, forces: Tensor) -> Tensor:
         """``(..., H_p, 6)`` forces padded to the array's own horizon (the last one held)."""
@@ -325,6 +346,14 @@ class LinearPredictor(_HistoryPredictor):
             raise ConfigError(f"ARX matrices must be 6×6, got {tuple(self.A.shape)}, {tuple(self.B.shape)}")
         self.c = torch.zeros(6, dtype=dtype) if c is None else torch.as_tensor(c, dtype=dtype).reshape(6)
         super().__init__(hp, self.B.shape[0], self.A.shape[0], dtype)
+        self._affine_map()  # built here so that the first control step does not pay for it
+
+    def _affine_map(self) -> AffineMap:
+        return cached(self, context_key(self.A, self.B, self.c), lambda: AffineMap(self), slot="_affine")
+
+    def linearise(self, forces: np.ndarray, seed: np.ndarray | None = None) -> tuple[np.ndarray, Any]:
+        """``Ŷ`` and the constant ``∂Ŷ/∂F · seed`` from the affine maps (:class:`~hcdrnn.control.sensitivity.AffineMap`)."""
+        return self._affine_map()(self.pose_hist, self.force_hist, forces, seed)
 
     def observe(self, measurement: Measurement, last_force: Tensor) -> None:
         self._push(measurement, last_force)

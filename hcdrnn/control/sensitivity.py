@@ -1,0 +1,269 @@
+"""The NMPC's fast path: predictions ``Ŷ`` and sensitivities ``∂Ŷ/∂U`` by explicit forward recursions, in NumPy.
+
+The reference is reverse-mode autograd through the torch predictor (:meth:`NMPCProblem.jacobian
+<hcdrnn.control.nmpc.NMPCProblem.jacobian>`); at one row a step of it is some 2,700 small torch ops,
+each a few µs of dispatch. Here the same numbers come from a few NumPy ops per cascade level
+(``tests/test_sensitivity.py`` checks them against autograd to 1e−10 in float64).
+
+**Arrays** (:class:`ArrayLinearisation`). Within one solve the predictor's context is fixed: the
+measured pose and force histories and the recurrent state of every level (the initial state for
+``ArrayPredictor(state="initial")``, the carried one otherwise). Each level ``k`` of
+:meth:`PredictorArray.cascade <hcdrnn.models.PredictorArray.cascade>` is then a feed-forward
+function of its input window ``X_k``, and ``X_k`` is a *linear* selection of the normalised
+sequence ``Z = [ỹ(t−n_y+1) … ỹ(t+H_p−1); u(t−n_u+1) … u(t+H_p−1)]`` (measured poses, earlier
+levels' predictions, past and planned forces). The selection, the members' input weights, the skip
+term, the extrapolation and the target scale are folded once into one matrix per level,
+``R_k = [W_k M_k; ext_k + σ_r ∘ w_skip,k M_k]``, so a level is ``R_k Z`` (the members' drive and the
+affine part), the member's own nonlinearity on the drive (:func:`_member_head`), and the same for the
+tangents ``R_k ∂Z/∂U`` (the nonlinearity's gradient ``coef`` contracts the drive's tangents). The
+matrices come from probing the array's own (linear) ``_level_inputs`` and ``_extrapolate`` with a
+basis, so the layout is the array's, whatever ``n_y``, ``n_u`` and ``inputs``. Members: DRNN,
+HCDRNN, MLP, GRU; any other member has no fast path (the predictor falls back to autograd).
+
+**ARX** (:class:`AffineMap`): ``Ŷ`` is affine in the history and the planned forces; the maps are
+probed once from the predictor's own ``predict``, so ``∂Ŷ/∂U`` is a constant matrix.
+
+Cached NumPy copies of weights are rebuilt when any parameter or buffer of the source module is
+modified in place (torch's version counters), so a predictor whose array is trained further stays
+correct. Leading axes of ``forces`` broadcast against the context's batch, as for ``predict``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from hcdrnn.models.baselines import GRU, MLP
+from hcdrnn.models.drnn import DRNN, HCDRNN
+
+__all__ = ["AffineMap", "ArrayLinearisation", "module_version", "supported_member"]
+
+
+def module_version(module: nn.Module) -> tuple[int, ...]:
+    """In-place modification counters of a module's parameters and buffers (a cache key)."""
+    return tuple(t._version for t in (*module.parameters(), *module.buffers()))
+
+
+def supported_member(member: nn.Module) -> bool:
+    """Whether :class:`ArrayLinearisation` has a head for this member stack."""
+    return type(member) in (DRNN, HCDRNN, MLP, GRU)
+
+
+def _np(x: Tensor) -> np.ndarray:
+    return x.detach().cpu().numpy()
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+class ArrayLinearisation:
+    """Forward-sensitivity evaluation of the first ``hp`` levels of a :class:`~hcdrnn.models.PredictorArray`.
+
+    Built once per array (``rebuild`` when its weights changed); :meth:`context` turns a predictor
+    context into NumPy constants, :meth:`__call__` evaluates ``Ŷ`` and optionally ``∂Ŷ/∂U``.
+    """
+
+    def __init__(self, array: nn.Module, hp: int) -> None:
+        self.array, self.hp = array, hp
+        self.version = module_version(array)
+        cfg, member = array.config, array.member
+        self.n_y, self.n_u = cfg.n_y, cfg.n_u
+        dtype = array.pose_mean.dtype
+        self.ly, self.lu = (cfg.n_y + hp) * 6, (cfg.n_u - 1 + hp) * 6  # Z = [poses; forces], flattened
+        size = self.ly + self.lu
+        with torch.no_grad():
+            basis = torch.eye(size, dtype=dtype)
+            yb, ub = basis[:, : self.ly].reshape(size, -1, 6), basis[:, self.ly :].reshape(size, -1, 6)
+            W, b = self._input_weights(member)  # (G, K, m), (G, K) or None
+            ts = array.target_scale
+            self.rows, self.bias = [], []  # per level: R_k (6K + 6, size), bias (6K + 6,)
+            for k in range(hp):
+                lv = array.level(k)
+                M = array._level_inputs(yb[:, : cfg.n_y + k], ub, k).permute(1, 2, 0)  # (6, m, size): X_k = M Z
+                drive = (W[lv] @ M).flatten(0, 1)  # (6K, size)
+                lin = array._extrapolate(yb[:, : cfg.n_y + k]).T  # (6, size)
+                lin_b = torch.zeros(6, dtype=dtype)
+                if array.skip_weight is not None:
+                    lin = lin + ts[:, None] * (array.skip_weight[lv].unsqueeze(1) @ M).squeeze(1)
+                    lin_b = ts * array.skip_bias[lv]
+                drive_b = torch.zeros(drive.shape[0], dtype=dtype) if b is None else b[lv].flatten()
+                self.rows.append(_np(torch.cat([drive, lin])))
+                self.bias.append(_np(torch.cat([drive_b, lin_b]))[:, None])
+        self.K = W.shape[1]
+        self.kind = "gru" if isinstance(member, GRU) else "mlp" if isinstance(member, MLP) else "drnn"
+        p = {n: _np(t) for n, t in member.named_parameters()}
+        ts_g = np.tile(_np(ts), cfg.hp)  # σ_r of every group g = 6k + j
+        self.w_out = p["w_out"] * ts_g[:, None]  # (G, K'), σ_r folded into the read-out
+        self.b_out = None if member.b_out is None else p["b_out"] * ts_g
+        if self.kind == "mlp":
+            self.layers = [(_np(w), None if not member.biases else _np(member.biases[i])) for i, w in
+                           enumerate(member.weights)][1:]
+        if self.kind == "gru":
+            self.w_hh = p["w_hh"]
+            self.b_hh = None if member.b_hh is None else p["b_hh"]
+        self.pose_mean, self.pose_scale = _np(array.pose_mean), _np(array.pose_scale)
+        self.force_mean, self.force_scale = _np(array.force_mean), _np(array.force_scale)
+
+    @staticmethod
+    def _input_weights(member: nn.Module) -> tuple[Tensor, Tensor | None]:
+        """The member's input-side affine map (its "drive"): W (G, K, m) and bias (G, K)."""
+        if isinstance(member, GRU):
+            return member.w_ih, member.b_ih
+        if isinstance(member, MLP):
+            return member.weights[0], member.biases[0] if member.config.bias else None
+        return member.w_in, member.b_hidden
+
+    # ------------------------------------------------------------------ context
+    def context(self, pose_hist: Tensor, force_hist: Tensor, state: Any) -> dict[str, np.ndarray]:
+        """NumPy constants of one solve: the normalised history part of ``Z`` and the members' state terms."""
+        a = self.array
+        y = (pose_hist[..., pose_hist.shape[-2] - self.n_y :, :] - a.pose_mean) / a.pose_scale  # (B, n_y, 6)
+        u = (force_hist[..., force_hist.shape[-2] - (self.n_u - 1) :, :] - a.force_mean) / a.force_scale
+        out = {"y": _np(y.flatten(-2)), "u": _np(u.flatten(-2))}
+        levels = state[: self.hp]
+        if self.kind == "drnn":  # the context term Σ_k (W^D − aZ) γ(t−k): a constant offset of the drive
+            groups = {"context": -3, "z": -2}  # the group axis of each state field
+            stacked = type(levels[0])(*(torch.cat(f, groups[name]) for name, f in zip(levels[0]._fields, zip(*levels))))
+            weight = a.member._context_weight(stacked, slice(0, 6 * self.hp))
+            out["ctx"] = _np((weight * stacked.context).sum(-1))  # (B, G, n)
+        elif self.kind == "gru":
+            h = torch.cat([s.hidden for s in levels], -2)  # (B, G, h)
+            out["h"] = _np(h)
+        return out
+
+    # ------------------------------------------------------------------ evaluation
+    def __call__(self, ctx: dict[str, np.ndarray], forces: np.ndarray,
+                 seed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """``Ŷ (..., B, hp, 6)`` and, given ``seed = ∂F/∂U`` (hp·6, n), ``∂Ŷ/∂U (..., B, hp·6, n)``.
+
+        ``forces`` ``F = [u(t) … u(t+hp−1)]`` ``(..., B, hp, 6)``; the context's batch is ``B``.
+        """
+        lead = forces.shape[:-2]
+        fut = ((forces - self.force_mean) / self.force_scale).reshape(*lead, -1)
+        hist_y = np.broadcast_to(ctx["y"], (*lead, ctx["y"].shape[-1]))
+        hist_u = np.broadcast_to(ctx["u"], (*lead, ctx["u"].shape[-1]))
+        ny6 = hist_y.shape[-1]
+        zeros = np.zeros((*lead, self.ly - ny6), dtype=hist_y.dtype)
+        Z = np.concatenate([hist_y, zeros, hist_u, fut], -1)[..., None]  # (..., L, 1)
+        dZ = None
+        if seed is not None:
+            dZ = np.zeros((*lead, Z.shape[-2], seed.shape[-1]), dtype=Z.dtype)
+            dZ[..., self.ly + hist_u.shape[-1] :, :] = seed / np.tile(self.force_scale, self.hp)[:, None]
+        K6 = 6 * self.K
+        for k in range(self.hp):
+            g = slice(6 * k, 6 * k + 6)
+            s = self.rows[k] @ Z + self.bias[k]  # (..., 6K + 6, 1)
+            y, coef = self._head(s[..., :K6, 0].reshape(*lead, 6, self.K), ctx, g, dZ is not None)
+            row = ny6 + 6 * k
+            Z[..., row : row + 6, 0] = s[..., K6:, 0] + y
+            if dZ is not None:
+                ds = self.rows[k] @ dZ  # (..., 6K + 6, n)
+                dd = ds[..., :K6, :].reshape(*lead, 6, self.K, -1)
+                dZ[..., row : row + 6, :] = ds[..., K6:, :] + (coef[..., None, :] @ dd)[..., 0, :]
+        P = Z[..., ny6 : ny6 + 6 * self.hp, 0].reshape(*lead, self.hp, 6)
+        Y = self.pose_mean + self.pose_scale * P
+        if dZ is None:
+            return Y, None
+        return Y, np.tile(self.pose_scale, self.hp)[:, None] * dZ[..., ny6 : ny6 + 6 * self.hp, :]
+
+    def _head(self, drive: np.ndarray, ctx: dict[str, np.ndarray], g: slice,
+              grad: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """The member's output ``σ_r·(net)`` (..., 6) from its drive (..., 6, K), and ``coef`` (..., 6, K),
+        its gradient with respect to the drive (the members of one level are independent)."""
+        w_out = self.w_out[g]
+        if self.kind == "drnn":
+            gamma = np.tanh(drive + ctx["ctx"][..., g, :])
+            y = (w_out * gamma).sum(-1)
+            coef = w_out * (1.0 - gamma * gamma) if grad else None
+        elif self.kind == "mlp":
+            hs = [np.tanh(drive)]
+            for w, b in self.layers:
+                pre = (w[g] @ hs[-1][..., None])[..., 0]
+                hs.append(np.tanh(pre if b is None else pre + b[g]))
+            y = (w_out * hs[-1]).sum(-1)
+            coef = None
+            if grad:
+                coef = w_out * (1.0 - hs[-1] * hs[-1])
+                for (w, _), h in zip(reversed(self.layers), reversed(hs[:-1])):
+                    coef = (coef[..., None, :] @ w[g])[..., 0, :] * (1.0 - h * h)
+        else:  # GRU with the hidden state of the context
+            h = ctx["h"][..., g, :]
+            rec = (self.w_hh[g] @ h[..., None])[..., 0]
+            rec = rec if self.b_hh is None else rec + self.b_hh[g]
+            (d_r, d_u, d_c), (r_r, r_u, r_c) = np.split(drive, 3, -1), np.split(rec, 3, -1)
+            reset, update = _sigmoid(d_r + r_r), _sigmoid(d_u + r_u)
+            cand = np.tanh(d_c + reset * r_c)
+            y = (w_out * ((1.0 - update) * cand + update * h)).sum(-1)
+            coef = None
+            if grad:
+                a_c = w_out * (1.0 - update) * (1.0 - cand * cand)
+                a_u = w_out * (h - cand) * update * (1.0 - update)
+                coef = np.concatenate([a_c * r_c * reset * (1.0 - reset), a_u, a_c], -1)
+        return (y if self.b_out is None else y + self.b_out[g]), coef
+
+
+class AffineMap:
+    """``Ŷ = c + M_h h + M_F F`` of a predictor that is affine in its history ``h`` and planned forces ``F``.
+
+    Probed once from ``predict`` (basis vectors as batch rows), so the maps are the predictor's own.
+    """
+
+    def __init__(self, predictor: Any) -> None:
+        hp, n_y, n_u = predictor.hp, predictor.n_y, predictor.n_u
+        dt = predictor.dtype
+        ny, nu, nf = n_y * 6, (n_u - 1) * 6, hp * 6
+        size = ny + nu + nf
+        basis = torch.cat([torch.eye(size, dtype=dt), torch.zeros(1, size, dtype=dt)])  # last row: the constant
+        saved = predictor.pose_hist, predictor.force_hist
+        try:
+            predictor.pose_hist = basis[:, :ny].reshape(size + 1, n_y, 6)
+            predictor.force_hist = basis[:, ny : ny + nu].reshape(size + 1, n_u - 1, 6)
+            with torch.no_grad():
+                Y = predictor.predict(basis[:, ny + nu :].reshape(size + 1, hp, 6)).flatten(1)  # (size + 1, hp·6)
+        finally:
+            predictor.pose_hist, predictor.force_hist = saved
+        c = Y[-1]
+        M = (Y[:-1] - c).T  # (hp·6, size)
+        self.c, self.M_h, self.M_F = _np(c), _np(M[:, : ny + nu]), _np(M[:, ny + nu :])
+        self.n_y, self.n_u = n_y, n_u
+
+    def __call__(self, pose_hist: Tensor, force_hist: Tensor, forces: np.ndarray,
+                 seed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """``Ŷ (..., B, hp, 6)`` and, given ``seed = ∂F/∂U``, the constant ``∂Ŷ/∂U`` broadcast to the batch."""
+        h = torch.cat([pose_hist[:, pose_hist.shape[1] - self.n_y :].flatten(1),
+                       force_hist[:, force_hist.shape[1] - (self.n_u - 1) :].flatten(1)], 1)
+        base = _np(h) @ self.M_h.T + self.c  # (B, hp·6)
+        lead = forces.shape[:-2]
+        Y = (base + forces.reshape(*lead, -1) @ self.M_F.T).reshape(forces.shape)
+        if seed is None:
+            return Y, None
+        return Y, np.broadcast_to(self.M_F @ seed, (*lead, self.M_F.shape[0], seed.shape[-1])).copy()
+
+
+def cached(owner: Any, key: tuple, build: Callable[[], Any], slot: str = "_fast_cache") -> Any:
+    """``build()`` memoised on ``owner`` under ``key`` (the key's objects are held, so ids stay unique)."""
+    hit = getattr(owner, slot, None)
+    same = lambda a, b: a is b or (type(a) is int and type(b) is int and a == b)  # noqa: E731
+    if hit is not None and len(hit[0]) == len(key) and all(same(a, b) for a, b in zip(hit[0], key)):
+        return hit[1]
+    value = build()
+    setattr(owner, slot, (key, value))
+    return value
+
+
+def context_key(*trees: Any) -> tuple:
+    """The tensors of ``trees`` (tensors and nested tuples of them) and their version counters: equal keys
+    mean the same, unmodified context."""
+    leaves, todo = [], list(trees)
+    while todo:
+        x = todo.pop()
+        if isinstance(x, Tensor):
+            leaves.append(x)
+        else:
+            todo.extend(x)
+    return (*leaves, *(leaf._version for leaf in leaves))
