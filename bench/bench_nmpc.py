@@ -12,9 +12,15 @@ For a trained array (default ``checkpoints/hcdrnn_hp10``) the script
    on the array rebuilt in CasADi (``bench/casadi_model.py``; same weights, same context, targets,
    ``u(t−1)``, bounds and warm start; the box and rate limits as true constraints), after checking
    that the CasADi predictions equal torch's;
-3. prints, per solver, the median and p99 time per control step and the cost reached, the cost gap
+3. prints, per solver, the median and p99 time per control step, the first-step latency (the first solve
+   of a freshly built predictor and problem, as a new controller's), the cost reached, the cost gap
    ``J_project / J_ipopt − 1`` and the time ratio ``t_ipopt / t_project``, against the targets (best
    solver within 1 % of the reference cost; the project ≥ 5× faster than IPOPT; 10 ms per step).
+
+The project's solvers run on the predictor's fast path (``hcdrnn.control.sensitivity``, the default);
+the row ``gauss_newton, autograd`` is the real-time iteration on the autograd Jacobian, the path before
+it, timed in the same run. Every ``--hu`` (default 5, the experiments', and 2) is benched on the same
+recorded problems (the warm start cut to its first ``H_u`` rows), each against its own IPOPT NLP.
 
 Every cost in the table is ``NMPCProblem.cost`` evaluated in float64 (a float64 copy of the model), so
 all solvers are scored by the same function; the project's solvers run in the model's own dtype
@@ -24,7 +30,7 @@ the IPOPT call (``nlpsol`` built once with the context as its parameter, its bui
 apart; MX graph and exact Hessian by default, ``--ipopt-sym SX``, ``--ipopt-jit``), one thread.
 
     python bench/bench_nmpc.py [--checkpoint checkpoints/hcdrnn_hp10 [checkpoints/drnn_hp10 ...]]
-        [--data data/stewart.h5] [--steps 40] [--iterations 1 2 3 5 10] [--repeats 1]
+        [--data data/stewart.h5] [--steps 40] [--iterations 1 2 3 5 10] [--hu 5 2] [--repeats 1]
         [--out results/bench_nmpc.md] [--json results/bench_nmpc.json]
 """
 
@@ -101,11 +107,18 @@ def load_array(path: str):
     return build_from_checkpoint(ckpt)
 
 
-def variant(template, predictor, solver: str | None = None, iterations: int | None = None):
+def variant(template, predictor, solver: str | None = None, iterations: int | None = None, **changes):
     """The ``NMPCProblem`` ``template`` (horizons, weights, bounds, fixed legs: every field) on ``predictor``
-    with another solver and iteration cap (``None``: the template's solver, and that solver's default cap)."""
+    with another solver and iteration cap (``None``: the template's solver, and that solver's default cap)
+    and any other ``changes`` (e.g. ``hu``, ``fast``)."""
     solver = template.solver if solver is None else solver
-    return dataclasses.replace(template, predictor=predictor, solver=solver, iterations=iterations)
+    return dataclasses.replace(template, predictor=predictor, solver=solver, iterations=iterations, **changes)
+
+
+def at_horizon(snap: "Snapshot", hu: int) -> "Snapshot":
+    """The snapshot's problem for ``H_u = hu``: the warm start's first ``hu`` rows (its last one held if shorter)."""
+    idx = torch.clamp(torch.arange(hu), max=snap.guess.shape[1] - 1)
+    return dataclasses.replace(snap, guess=snap.guess[:, idx])
 
 
 def record_closed_loop(array, plant, experiment: str, loop_iterations: int | None,
@@ -160,10 +173,9 @@ def pct(x: list[float], q: float) -> float:
 
 
 # ------------------------------------------------------------------------------ one model
-def bench_model(path: str, array, args, plant) -> dict[str, Any]:
-    from casadi_model import IpoptNMPC, member_kind
-
-    from hcdrnn.control import ArrayPredictor
+def bench_model(path: str, array, args, plant) -> list[dict[str, Any]]:
+    """Record the closed loop once, then bench every ``--hu`` on the same recorded problems."""
+    from casadi_model import member_kind
 
     kind = member_kind(array)
     cfg = array.config
@@ -175,22 +187,35 @@ def bench_model(path: str, array, args, plant) -> dict[str, Any]:
     if not snaps:
         raise RuntimeError("the closed loop made no control step")
     idx = np.unique(np.linspace(1 if len(snaps) > 1 else 0, len(snaps) - 1, args.steps).round().astype(int))
-    picked = [snaps[i] for i in idx]
     log(f"[{path}] closed loop: {len(snaps)} steps in {loop_time:.1f} s"
-        f"{' (' + loop.failure + ')' if loop.failure else ''}; benchmarking {len(picked)} steps")
+        f"{' (' + loop.failure + ')' if loop.failure else ''}; benchmarking {len(idx)} steps at H_u = {args.hu}")
+    return [bench_horizon(path, array, args, kind, dtype, snaps, loop, loop_time, dataclasses.replace(template, hu=hu),
+                          [at_horizon(snaps[i], hu) for i in idx]) for hu in args.hu]
 
+
+def bench_horizon(path, array, args, kind, dtype, snaps, loop, loop_time, template, picked) -> dict[str, Any]:
+    """Every solver and IPOPT on the recorded problems ``picked`` at the template's horizons."""
+    from casadi_model import IpoptNMPC
+
+    from hcdrnn.control import ArrayPredictor
+
+    cfg = array.config
+    model_dtype = next(array.parameters()).dtype
     # the solvers, in the run dtype; the float64 scorer; IPOPT on the same weights
     run_array = array if dtype == model_dtype else copy.deepcopy(array).to(dtype)
-    pred = ArrayPredictor(run_array, dtype=None)  # the run dtype, as chosen by --dtype
-    configs = [("paper", k) for k in args.paper_iterations] + [("gauss_newton", k) for k in args.iterations]
-    problems = {(s, k): variant(template, pred, s, k) for s, k in configs}
+    pred = ArrayPredictor(run_array, dtype=None, hp=template.hp)  # the run dtype, as chosen by --dtype
+    # (solver, cap, fast): the fast path (default), and the autograd reference of the real-time iteration
+    configs = [("paper", k, True) for k in args.paper_iterations] + [("gauss_newton", k, True) for k in args.iterations]
+    configs += [("gauss_newton", 1, False)] if args.autograd_reference else []
+    problems = {(s, k, f): variant(template, pred, s, k, fast=f) for s, k, f in configs}
     array64 = copy.deepcopy(array).double()
-    pred64 = ArrayPredictor(array64)
+    pred64 = ArrayPredictor(array64, hp=template.hp)
     scorer = variant(template, pred64)
     jit = {"jit": True, "compiler": "shell", "jit_cleanup": True, "jit_options": {"flags": ["-O2"]}}
     ipopt = IpoptNMPC(array64, scorer, sym=args.ipopt_sym, tol=args.tol, max_iter=args.max_iter,
                       options=jit if args.ipopt_jit else None)
-    log(f"[{path}] IPOPT NLP ({args.ipopt_sym}{', JIT' if args.ipopt_jit else ''}) built in {ipopt.build_time:.2f} s")
+    log(f"[{path}] H_u = {template.hu}: IPOPT NLP ({args.ipopt_sym}{', JIT' if args.ipopt_jit else ''}) built in "
+        f"{ipopt.build_time:.2f} s")
 
     # the CasADi model against torch's NMPCProblem.predict, at the warm start and a random plan
     gen = torch.Generator().manual_seed(0)
@@ -208,7 +233,15 @@ def bench_model(path: str, array, args, plant) -> dict[str, Any]:
     if dev64 > args.verify_tol:
         raise RuntimeError(f"the CasADi model differs from torch by {dev64:.3e} m > {args.verify_tol:g}")
 
-    series = {c: Series(c[0], c[1]) for c in configs}
+    series = {c: Series(c[0] if c[2] else f"{c[0]}, autograd", c[1]) for c in configs}
+    # first-step latency: a fresh predictor and problem (as a controller builds them), its first solve timed
+    for c in configs:
+        fresh = variant(template, ArrayPredictor(run_array, dtype=None, hp=template.hp), c[0], c[1], fast=c[2])
+        s = picked[0]
+        set_context(fresh.predictor, s)
+        t0 = time.perf_counter()
+        fresh.solve(s.reference.to(dtype), s.u_prev.to(dtype), s.guess.to(dtype))
+        series[c].extra["first_step_s"] = time.perf_counter() - t0
     ref = Series("IPOPT")
     start_cost = Series("warm start (no solve)")
     statuses: dict[str, int] = {}
@@ -288,9 +321,11 @@ def summarise(path, kind, cfg, template, args, dtype, snaps, loop, loop_time, pi
             "speedup_vs_ipopt": t_ref / med, "budget_met": bool(pct(ser.times, 99) <= BUDGET_S), "reference": ser is ref,
             "per_step_cost": ser.costs, "per_step_iterations": ser.iterations,
             "times_ms": [1e3 * t for t in ser.times], "cpu_ms": [1e3 * t for t in ser.cpu],
+            "first_step_ms": 1e3 * ser.extra["first_step_s"] if "first_step_s" in ser.extra else None,
         })
     J0 = np.asarray(start_cost.costs)
     rows.append({"solver": start_cost.name, "cap": None, "median_ms": None, "p99_ms": None, "cpu_median_ms": None,
+                 "first_step_ms": None,
                  "cpu_speedup_vs_ipopt": None, "mean_iterations": None,
                  "mean_cost": float(J0.mean()), "gap_mean_cost": float(J0.sum() / Jref.sum() - 1),
                  "gap_median": float(np.median(J0 / Jref - 1)), "gap_max": float((J0 / Jref - 1).max()),
@@ -355,16 +390,18 @@ def markdown(results: list[dict[str, Any]], header: dict[str, Any]) -> str:
                 f"{r['cost_check_rel']:.1e} (relative). IPOPT: {r['ipopt_sym']} graph{', JIT-compiled' if r['ipopt_jit'] else ''}, "
                 f"exact Hessian, tol {r['ipopt_tol']:g}; NLP built once in {r['ipopt_build_s']:.2f} s (not in the times); "
                 f"status {r['ipopt_status']}; largest bound/rate violation {r['ipopt_max_violation_N']:.1e} N.", "",
-                "| solver | median ms/step | p99 ms/step | CPU median ms | mean iterations | mean cost J | "
-                "J / J_ipopt − 1 (ΣJ) | per-step median | per-step max | steps within 1 % | steps below IPOPT | "
-                "t_ipopt / t (wall; CPU) | ≤ 10 ms (p99) |",
-                "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+                "| solver | median ms/step | p99 ms/step | first step ms (÷ median) | CPU median ms | mean iterations | "
+                "mean cost J | J / J_ipopt − 1 (ΣJ) | per-step median | per-step max | steps within 1 % | "
+                "steps below IPOPT | t_ipopt / t (wall; CPU) | ≤ 10 ms (p99) |",
+                "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
         for row in r["rows"]:
             name = _label(row) + (" (reference)" if row["reference"] else "")
             ref = row["reference"]
             speed = "1" if ref else (f"{_f(row['speedup_vs_ipopt'], '.3g')}; {_f(row['cpu_speedup_vs_ipopt'], '.3g')}"
                                      if row["median_ms"] is not None else "–")
-            out.append(f"| {name} | {_f(row['median_ms'], '.2f')} | {_f(row['p99_ms'], '.2f')} | "
+            first = row.get("first_step_ms")
+            first = "–" if first is None else f"{first:.2f} ({first / row['median_ms']:.2g}×)"
+            out.append(f"| {name} | {_f(row['median_ms'], '.2f')} | {_f(row['p99_ms'], '.2f')} | {first} | "
                        f"{_f(row['cpu_median_ms'], '.2f')} | "
                        f"{_f(row['mean_iterations'], '.1f')} | {row['mean_cost']:.6g} | "
                        f"{'0' if ref else _gap(row['gap_mean_cost'])} | {'0' if ref else _gap(row['gap_median'])} | "
@@ -408,6 +445,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--iterations", type=int, nargs="+", default=[1, 2, 3, 5, 10], help="gauss_newton caps")
     p.add_argument("--paper-iterations", type=int, nargs="*", default=[1], help="paper solver K values")
     p.add_argument("--loop-iterations", type=int, default=None, help="gauss_newton cap of the recorded loop")
+    p.add_argument("--hu", type=int, nargs="+", default=[5, 2],
+                   help="control horizons H_u benched on the same recorded problems (H_p: the loop's)")
+    p.add_argument("--no-autograd-reference", dest="autograd_reference", action="store_false",
+                   help="skip the gauss_newton (≤ 1 it.) row on the autograd Jacobian (the path before the fast one)")
     p.add_argument("--dtype", choices=("model", "float32", "float64"), default="float64",
                    help="dtype the project's solvers run in (default: %(default)s, as ArrayPredictor; model: the checkpoint's)")
     p.add_argument("--repeats", type=int, default=1, help="times each step is solved (all are timed)")
@@ -448,7 +489,7 @@ def main(argv: list[str] | None = None) -> int:
             except TypeError as exc:
                 fail(f"{path}: {exc}")
         plant = load_dataset(args.data).plant
-        results = [bench_model(path, array, args, plant) for path, array in zip(args.checkpoint, arrays)]
+        results = [r for path, array in zip(args.checkpoint, arrays) for r in bench_model(path, array, args, plant)]
         text = markdown(results, header)
         print(text)
         if args.out:

@@ -214,12 +214,27 @@ class NMPCProblem:
         Y = self.predict(U) if Y is None else Y
         return self.residuals(U, Y, R, u_prev)[0].square().sum(1)
 
+    def _structure(self, n: int, dtype: torch.dtype) -> dict[str, Tensor]:
+        """Constant matrices of ``n = H_u·6`` decision variables (built once per size and dtype): the
+        increment map ``D`` (Δu = D U − [u(t−1); 0]), the constraint rows ``C = [D; I]`` and ``C Cᵀ``, the
+        repeated bounds, the rows of free legs and the LM block ``√λ I``."""
+        cache = self._bounds.setdefault("structure", {})
+        if (n, dtype) not in cache:
+            b, hu = self._bounds, n // 6
+            eye = torch.eye(n, dtype=dtype)
+            D = eye - torch.diag(torch.ones(n - 6, dtype=dtype), -6)
+            C = torch.cat([D, eye])  # constraint rows (2n, n): rates, then box
+            cache[n, dtype] = {"eye": eye, "D": D, "C": C, "CCt": C @ C.T, "rows": torch.arange(2 * n),
+                               "du": b["du_max"].to(dtype).repeat(hu), "u_min": b["u_min"].to(dtype).repeat(hu),
+                               "u_max": b["u_max"].to(dtype).repeat(hu), "use": b["free"].repeat(2 * hu),
+                               "lm": math.sqrt(self.damping) * eye}
+        return cache[n, dtype]
+
     def _residual_jacobian(self, jac: Tensor, active: Tensor) -> Tensor:
         """``∂r/∂U`` (B, m, H_u·6) from ``∂Ŷ/∂U`` and the active bound mask."""
         n = jac.shape[-1]
-        d = torch.eye(n, dtype=jac.dtype) - torch.diag(torch.ones(n - 6, dtype=jac.dtype), -6)  # Δu = D U − d0
         a_e = -math.sqrt(self.rho1) / self.y_scale * jac
-        a_d = (math.sqrt(self.rho2) / self.u_scale * d).expand(jac.shape[0], n, n)
+        a_d = (math.sqrt(self.rho2) / self.u_scale * self._structure(n, jac.dtype)["D"]).expand(jac.shape[0], n, n)
         a_w = math.sqrt(self.rho_y) / self.y_scale * active.unsqueeze(-1).to(jac.dtype) * jac
         a = torch.cat([a_e, a_d, a_w], dim=1)
         if self.fixed_forces:  # held legs are no decision variables: no columns, so no step along them
@@ -272,7 +287,7 @@ class NMPCProblem:
     def _least_squares(self, A: Tensor, r: Tensor) -> Tensor:
         """``argmin_δ ‖r + A δ‖² + λ‖δ‖²`` (B, n), by least squares on the stacked system."""
         batch, n = A.shape[0], A.shape[-1]
-        lm = math.sqrt(self.damping) * torch.eye(n, dtype=A.dtype).expand(batch, n, n)
+        lm = self._structure(n, A.dtype)["lm"].expand(batch, n, n)
         rhs = torch.cat([-r, torch.zeros(batch, n, dtype=r.dtype)], dim=1).unsqueeze(-1)
         return torch.linalg.lstsq(torch.cat([A, lm], dim=1), rhs).solution.squeeze(-1)
 
@@ -300,18 +315,14 @@ class NMPCProblem:
         feasible for ``α ≤ 1`` (the line search).
         """
         batch, n = A.shape[0], A.shape[-1]
-        b, dt = self._bounds, A.dtype
+        dt = A.dtype
         hu, m = n // 6, 2 * n
-        eye = torch.eye(n, dtype=dt)
-        D = eye - torch.diag(torch.ones(n - 6, dtype=dt), -6)  # increments v = D U − [u(t−1); 0]
-        C = torch.cat([D, eye])  # constraint rows (2n, n): rates, then box
-        CCt = C @ C.T
+        k = self._structure(n, dt)
+        eye, D, C, CCt, use, rows = k["eye"], k["D"], k["C"], k["CCt"], k["use"], k["rows"]
         Uf = U.flatten(1)
         v = Uf @ D.T - torch.cat([u_prev, torch.zeros(batch, n - 6, dtype=dt)], 1)
-        du = b["du_max"].repeat(hu)
-        lo = torch.cat([-du - v, b["u_min"].repeat(hu) - Uf], 1).clamp(max=0)  # (B, 2n) bounds of C δ; δ = 0 feasible
-        hi = torch.cat([du - v, b["u_max"].repeat(hu) - Uf], 1).clamp(min=0)
-        use = b["free"].repeat(2 * hu)  # held legs: no constraint rows
+        lo = torch.cat([-k["du"] - v, k["u_min"] - Uf], 1).clamp(max=0)  # (B, 2n) bounds of C δ; δ = 0 feasible
+        hi = torch.cat([k["du"] - v, k["u_max"] - Uf], 1).clamp(min=0)
         rel = max(1e-12, 64 * torch.finfo(dt).eps)  # activity and blocking tolerance (relative)
         scale = 1.0 + torch.maximum(Uf.abs().amax(1), u_prev.abs().amax(1)).unsqueeze(-1)  # N (bounds may be ±inf)
         g0 = (A.transpose(1, 2) @ r.unsqueeze(-1)).squeeze(-1)  # ½∇ of the model at δ = 0
@@ -329,7 +340,6 @@ class NMPCProblem:
         delta = torch.zeros(batch, n, dtype=dt)
         c = torch.zeros(batch, m, dtype=dt)  # C δ
         done = torch.zeros(batch, dtype=torch.bool)
-        rows = torch.arange(m)
         for _ in range(rounds):
             work = (state != 0).to(dt)
             Cm = C * work.unsqueeze(-1)  # working rows; the others 0
