@@ -18,9 +18,15 @@ says, the scheme cannot enforce it; predicted violations are also counted.
 **Why scaled units [J].** In SI units a 1 mm error costs 1e−6 while a 1 N force step costs 1, so
 ``ρ₂`` would swamp the tracking term; errors are weighed in mm (``y_scale = 1e−3``) and forces in N.
 
-**Jacobian** ``∂Ŷ/∂U`` ``(B, H_p·6, H_u·6)``: reverse-mode autograd through the predictor, one
-forward and one backward pass on ``U`` replicated once per output (:meth:`NMPCProblem.jacobian`).
-It relies on batch rows being independent and on predictors broadcasting extra leading axes.
+**Jacobian** ``∂Ŷ/∂U`` ``(B, H_p·6, H_u·6)``. The solvers take ``Ŷ`` and ``∂Ŷ/∂U`` (and the line
+search's predictions) from :meth:`NMPCProblem.linearise`: by default (``fast=True``) the predictor's
+fast path, an explicit forward-sensitivity recursion in NumPy (:mod:`hcdrnn.control.sensitivity`;
+the arrays with DRNN, HCDRNN, MLP or GRU members in either state mode, and the ARX model), equal to
+autograd to rounding (``tests/test_sensitivity.py``: 1e−10). Predictors without one (the TS fuzzy
+model's :class:`~hcdrnn.control.predictors.HistoryModelPredictor`, the oracle's plant, other member
+types) and ``fast=False`` use the reference, reverse-mode autograd through the predictor: one forward
+and one backward pass on ``U`` replicated once per output (:meth:`NMPCProblem.jacobian`). It relies
+on batch rows being independent and on predictors broadcasting extra leading axes.
 
 **Solvers.**
 
