@@ -18,9 +18,15 @@ says, the scheme cannot enforce it; predicted violations are also counted.
 **Why scaled units [J].** In SI units a 1 mm error costs 1e−6 while a 1 N force step costs 1, so
 ``ρ₂`` would swamp the tracking term; errors are weighed in mm (``y_scale = 1e−3``) and forces in N.
 
-**Jacobian** ``∂Ŷ/∂U`` ``(B, H_p·6, H_u·6)``: reverse-mode autograd through the predictor, one
-forward and one backward pass on ``U`` replicated once per output (:meth:`NMPCProblem.jacobian`).
-It relies on batch rows being independent and on predictors broadcasting extra leading axes.
+**Jacobian** ``∂Ŷ/∂U`` ``(B, H_p·6, H_u·6)``. The solvers take ``Ŷ`` and ``∂Ŷ/∂U`` (and the line
+search's predictions) from :meth:`NMPCProblem.linearise`: by default (``fast=True``) the predictor's
+fast path, an explicit forward-sensitivity recursion in NumPy (:mod:`hcdrnn.control.sensitivity`;
+the arrays with DRNN, HCDRNN, MLP or GRU members in either state mode, and the ARX model), equal to
+autograd to rounding (``tests/test_sensitivity.py``: 1e−10). Predictors without one (the TS fuzzy
+model's :class:`~hcdrnn.control.predictors.HistoryModelPredictor`, the oracle's plant, other member
+types) and ``fast=False`` use the reference, reverse-mode autograd through the predictor: one forward
+and one backward pass on ``U`` replicated once per output (:meth:`NMPCProblem.jacobian`). It relies
+on batch rows being independent and on predictors broadcasting extra leading axes.
 
 **Solvers.**
 
@@ -105,6 +111,7 @@ class NMPCProblem:
     # legs (1-based) whose force is not optimised but held at u(t−1): the paper's "link 1 only" ablation
     # is fixed_forces=(2, 3, 4, 5, 6) (docs/paper.md §6); empty: all six forces are decision variables
     fixed_forces: Sequence[int] = ()
+    fast: bool = True  # Ŷ and ∂Ŷ/∂U through the predictor's fast path where it has one (else autograd)
     _bounds: dict = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -133,6 +140,7 @@ class NMPCProblem:
         self.fixed_forces = tuple(fixed)
         b["free"] = torch.ones(6, dtype=torch.bool)
         b["free"][[leg - 1 for leg in fixed]] = False
+        b["seed"] = self.expand(torch.eye(self.hu * 6, dtype=dtype).reshape(-1, self.hu, 6)).flatten(1).T.numpy()  # ∂F/∂U
         self._bounds = b
 
     # ------------------------------------------------------------------------------ pieces
@@ -182,6 +190,21 @@ class NMPCProblem:
         g = torch.zeros_like(reps) if g is None else g
         return Y[0].detach().reshape(batch, self.hp, 6), g.reshape(n_out, batch, -1).permute(1, 0, 2)
 
+    def linearise(self, U: Tensor, jacobian: bool = True) -> tuple[Tensor, Tensor | None]:
+        """``Ŷ (..., B, H_p, 6)`` and ``∂Ŷ/∂U (B, H_p·6, H_u·6)`` (``jacobian=False``: None), through the
+        predictor's fast path (``linearise``, :mod:`hcdrnn.control.sensitivity`) where it has one and
+        ``fast`` is set, else by autograd (:meth:`jacobian`, the reference) and :meth:`predict`."""
+        out = None
+        if self.fast and callable(getattr(self.predictor, "linearise", None)):
+            seed = self._bounds["seed"] if jacobian else None
+            out = self.predictor.linearise(self.expand(U).detach().numpy(), seed)
+        if out is not None:
+            return torch.from_numpy(out[0]), None if out[1] is None else torch.from_numpy(out[1])
+        if jacobian:
+            return self.jacobian(U)
+        with torch.no_grad():
+            return self.predict(U), None
+
     def residuals(self, U: Tensor, Y: Tensor, R: Tensor, u_prev: Tensor) -> tuple[Tensor, Tensor]:
         """Residual vector ``r`` (B, m) with ``J = ‖r‖²``, and the active output-bound mask (B, H_p·6)."""
         b = self._bounds
@@ -197,12 +220,27 @@ class NMPCProblem:
         Y = self.predict(U) if Y is None else Y
         return self.residuals(U, Y, R, u_prev)[0].square().sum(1)
 
+    def _structure(self, n: int, dtype: torch.dtype) -> dict[str, Tensor]:
+        """Constant matrices of ``n = H_u·6`` decision variables (built once per size and dtype): the
+        increment map ``D`` (Δu = D U − [u(t−1); 0]), the constraint rows ``C = [D; I]`` and ``C Cᵀ``, the
+        repeated bounds, the rows of free legs and the LM block ``√λ I``."""
+        cache = self._bounds.setdefault("structure", {})
+        if (n, dtype) not in cache:
+            b, hu = self._bounds, n // 6
+            eye = torch.eye(n, dtype=dtype)
+            D = eye - torch.diag(torch.ones(n - 6, dtype=dtype), -6)
+            C = torch.cat([D, eye])  # constraint rows (2n, n): rates, then box
+            cache[n, dtype] = {"eye": eye, "D": D, "C": C, "CCt": C @ C.T, "rows": torch.arange(2 * n),
+                               "du": b["du_max"].to(dtype).repeat(hu), "u_min": b["u_min"].to(dtype).repeat(hu),
+                               "u_max": b["u_max"].to(dtype).repeat(hu), "use": b["free"].repeat(2 * hu),
+                               "lm": math.sqrt(self.damping) * eye}
+        return cache[n, dtype]
+
     def _residual_jacobian(self, jac: Tensor, active: Tensor) -> Tensor:
         """``∂r/∂U`` (B, m, H_u·6) from ``∂Ŷ/∂U`` and the active bound mask."""
         n = jac.shape[-1]
-        d = torch.eye(n, dtype=jac.dtype) - torch.diag(torch.ones(n - 6, dtype=jac.dtype), -6)  # Δu = D U − d0
         a_e = -math.sqrt(self.rho1) / self.y_scale * jac
-        a_d = (math.sqrt(self.rho2) / self.u_scale * d).expand(jac.shape[0], n, n)
+        a_d = (math.sqrt(self.rho2) / self.u_scale * self._structure(n, jac.dtype)["D"]).expand(jac.shape[0], n, n)
         a_w = math.sqrt(self.rho_y) / self.y_scale * active.unsqueeze(-1).to(jac.dtype) * jac
         a = torch.cat([a_e, a_d, a_w], dim=1)
         if self.fixed_forces:  # held legs are no decision variables: no columns, so no step along them
@@ -239,7 +277,7 @@ class NMPCProblem:
         b = self._bounds
         converged = torch.zeros(U.shape[0], dtype=torch.bool)
         for it in range(1, self.iterations + 1):
-            Y, jac = self.jacobian(U)
+            Y, jac = self.linearise(U)
             e = ((R - Y) / self.y_scale).flatten(1)  # (B, n_out), scaled
             w = ((torch.relu(Y - b["y_max"]) - torch.relu(b["y_min"] - Y)) / self.y_scale).flatten(1)
             js = jac * (self.u_scale / self.y_scale)  # ∂(Ŷ/y_scale)/∂(U/u_scale)
@@ -249,14 +287,13 @@ class NMPCProblem:
             U = new
             if bool(converged.all()):
                 break
-        with torch.no_grad():
-            Y = self.predict(U)
+        Y = self.linearise(U, jacobian=False)[0]
         return U, Y, it, converged
 
     def _least_squares(self, A: Tensor, r: Tensor) -> Tensor:
         """``argmin_δ ‖r + A δ‖² + λ‖δ‖²`` (B, n), by least squares on the stacked system."""
         batch, n = A.shape[0], A.shape[-1]
-        lm = math.sqrt(self.damping) * torch.eye(n, dtype=A.dtype).expand(batch, n, n)
+        lm = self._structure(n, A.dtype)["lm"].expand(batch, n, n)
         rhs = torch.cat([-r, torch.zeros(batch, n, dtype=r.dtype)], dim=1).unsqueeze(-1)
         return torch.linalg.lstsq(torch.cat([A, lm], dim=1), rhs).solution.squeeze(-1)
 
@@ -284,18 +321,14 @@ class NMPCProblem:
         feasible for ``α ≤ 1`` (the line search).
         """
         batch, n = A.shape[0], A.shape[-1]
-        b, dt = self._bounds, A.dtype
+        dt = A.dtype
         hu, m = n // 6, 2 * n
-        eye = torch.eye(n, dtype=dt)
-        D = eye - torch.diag(torch.ones(n - 6, dtype=dt), -6)  # increments v = D U − [u(t−1); 0]
-        C = torch.cat([D, eye])  # constraint rows (2n, n): rates, then box
-        CCt = C @ C.T
+        k = self._structure(n, dt)
+        eye, D, C, CCt, use, rows = k["eye"], k["D"], k["C"], k["CCt"], k["use"], k["rows"]
         Uf = U.flatten(1)
         v = Uf @ D.T - torch.cat([u_prev, torch.zeros(batch, n - 6, dtype=dt)], 1)
-        du = b["du_max"].repeat(hu)
-        lo = torch.cat([-du - v, b["u_min"].repeat(hu) - Uf], 1).clamp(max=0)  # (B, 2n) bounds of C δ; δ = 0 feasible
-        hi = torch.cat([du - v, b["u_max"].repeat(hu) - Uf], 1).clamp(min=0)
-        use = b["free"].repeat(2 * hu)  # held legs: no constraint rows
+        lo = torch.cat([-k["du"] - v, k["u_min"] - Uf], 1).clamp(max=0)  # (B, 2n) bounds of C δ; δ = 0 feasible
+        hi = torch.cat([k["du"] - v, k["u_max"] - Uf], 1).clamp(min=0)
         rel = max(1e-12, 64 * torch.finfo(dt).eps)  # activity and blocking tolerance (relative)
         scale = 1.0 + torch.maximum(Uf.abs().amax(1), u_prev.abs().amax(1)).unsqueeze(-1)  # N (bounds may be ±inf)
         g0 = (A.transpose(1, 2) @ r.unsqueeze(-1)).squeeze(-1)  # ½∇ of the model at δ = 0
@@ -313,7 +346,6 @@ class NMPCProblem:
         delta = torch.zeros(batch, n, dtype=dt)
         c = torch.zeros(batch, m, dtype=dt)  # C δ
         done = torch.zeros(batch, dtype=torch.bool)
-        rows = torch.arange(m)
         for _ in range(rounds):
             work = (state != 0).to(dt)
             Cm = C * work.unsqueeze(-1)  # working rows; the others 0
@@ -353,7 +385,7 @@ class NMPCProblem:
         converged = torch.zeros(batch, dtype=torch.bool)
         Y = None
         for it in range(1, self.iterations + 1):
-            Y, jac = self.jacobian(U)
+            Y, jac = self.linearise(U)
             r, active = self.residuals(U, Y, R, u_prev)
             cost0 = r.square().sum(1)  # (B,)
             A = self._residual_jacobian(jac, active)  # (B, m, n)
@@ -368,16 +400,14 @@ class NMPCProblem:
             # backtracks, if needed, all in one batched predictor call (rows are independent, and a batch of
             # candidates costs about as much as one); the acceptance logic is the sequential one.
             alphas = [0.5**i for i in range(self.max_backtracks + 1)]
-            cands, preds = [self.project(U + delta, u_prev)], [None]
-            with torch.no_grad():
-                preds[0] = self.predict(cands[0])
+            cands = [self.project(U + delta, u_prev)]
+            preds = [self.linearise(cands[0], jacobian=False)[0]]
             for i, alpha in enumerate(alphas):
                 if i == 1:  # the full step did not settle every row: evaluate all the backtracks at once
                     rest = torch.stack([U + a * delta for a in alphas[1:]])  # (K, B, H_u, 6)
                     rest = self.project(rest.reshape(-1, *U.shape[1:]), u_prev.repeat(len(alphas) - 1, 1))
                     rest = rest.reshape(len(alphas) - 1, *U.shape)
-                    with torch.no_grad():
-                        Yr = self.predict(rest)
+                    Yr = self.linearise(rest, jacobian=False)[0]
                     cands += list(rest.unbind(0))
                     preds += list(Yr.unbind(0))
                 cand, Yc = cands[i], preds[i]
