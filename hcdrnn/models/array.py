@@ -313,7 +313,9 @@ class PredictorArray(nn.Module):
             raise ConfigError(f"forces must be (..., {cfg.hp}, {cfg.n_forces}), got {tuple(forces.shape)}")
         ypast = (pose_hist[..., pose_hist.shape[-2] - cfg.n_y :, :] - self.pose_mean) / self.pose_scale
         upast = force_hist[..., force_hist.shape[-2] - (cfg.n_u - 1) :, :]
-        batch = broadcast_shapes(ypast.shape[:-2], upast.shape[:-2], forces.shape[:-2])
+        # torch's own broadcast under torch.compile (the pure-Python one's generator does not trace)
+        shapes = torch.broadcast_shapes if torch.compiler.is_compiling() else broadcast_shapes
+        batch = shapes(ypast.shape[:-2], upast.shape[:-2], forces.shape[:-2])
         useq = torch.cat([upast.expand(*batch, *upast.shape[-2:]), forces.expand(*batch, *forces.shape[-2:])], dim=-2)
         return ypast.expand(*batch, *ypast.shape[-2:]), (useq - self.force_mean) / self.force_scale
 

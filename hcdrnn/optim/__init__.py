@@ -1,7 +1,7 @@
 """Training rules: the dead-zone optimizer (eqs. 6–11) and the chaos annealer (eq. 3)."""
 
 from hcdrnn.optim.annealer import ChaosAnnealer
-from hcdrnn.optim.array import dead_zone_array_epoch, dead_zone_array_step
+from hcdrnn.optim.array import compiled_epoch, dead_zone_array_epoch, dead_zone_array_step
 from hcdrnn.optim.dead_zone import (
     DeadZone,
     DeadZoneDeltas,
@@ -17,6 +17,7 @@ __all__ = [
     "DeadZoneDeltas",
     "DeadZoneTrace",
     "DeadZoneWeights",
+    "compiled_epoch",
     "dead_zone_array_epoch",
     "dead_zone_array_step",
     "dead_zone_params",

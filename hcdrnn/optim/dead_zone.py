@@ -75,7 +75,7 @@ class DeadZoneTrace(NamedTuple):
 
 def dead_zone_update(
     weights: DeadZoneWeights, deltas: DeadZoneDeltas, trace: DeadZoneTrace,
-    *, lr_out: float, lr_in: float, lr_ctx: float, lr_delta: float,
+    *, lr_out: float, lr_in: float, lr_ctx: float, lr_delta: float, sample_weight: Tensor | None = None,
 ) -> tuple[DeadZoneWeights, DeadZoneDeltas]:
     """One dead-zone step of ``G`` networks from ``B`` samples (mean of the per-sample updates).
 
@@ -87,6 +87,11 @@ def dead_zone_update(
         Errors, inputs, hidden outputs and contexts of the ``B`` samples.
     lr_out, lr_in, lr_ctx, lr_delta
         μ_o, μ_I, μ_D and μ_Δ.
+    sample_weight
+        ``(B,)`` weights that replace the batch mean ``1/B`` (None: the mean). A fixed-size batch
+        whose padded samples weigh 0 and whose ``A`` valid ones weigh ``1/A`` gives the mean over
+        the valid samples up to rounding; the compiled training step uses it so that streams that
+        ended keep the batch shape (:func:`~hcdrnn.optim.dead_zone_array_epoch`).
 
     Returns
     -------
@@ -108,7 +113,10 @@ def dead_zone_update(
     den_i = 1.0 + phi.square().sum(-1) * x.square().sum(-1)  # (B, G)
     gate_i = (ae > deltas.inp).to(e.dtype)
     coef_i = 2.0 * lr_in * gate_i * f_min * e / den_i  # (B, G)
-    d_w_in = torch.einsum("bg,bgn,bgm->gnm", coef_i, phi, x) / e.shape[0]  # (G, n, m), batch mean
+    if sample_weight is None:
+        d_w_in = torch.einsum("bg,bgn,bgm->gnm", coef_i, phi, x) / e.shape[0]  # (G, n, m), batch mean
+    else:
+        d_w_in = torch.einsum("bg,bgn,bgm->gnm", coef_i * sample_weight.unsqueeze(-1), phi, x)
     d_inp = 2.0 * lr_delta * gate_i * f_min * ae / den_i
 
     den_d = 1.0 + phi.square() * ctx.square().sum(-1)  # (B, G, n)
@@ -117,10 +125,12 @@ def dead_zone_update(
     d_w_ctx = coef_d.unsqueeze(-1) * ctx  # (B, G, n, v)
     d_ctx = 2.0 * lr_delta * gate_d * (f_min * ae).unsqueeze(-1) / den_d  # (B, G, n)
 
-    new_weights = DeadZoneWeights(
-        weights.w_in + d_w_in, weights.w_ctx + d_w_ctx.mean(0), weights.w_out + d_w_out.mean(0)
-    )
-    new_deltas = DeadZoneDeltas(deltas.out + d_out.mean(0), deltas.inp + d_inp.mean(0), deltas.ctx + d_ctx.mean(0))
+    if sample_weight is None:
+        mean = lambda d: d.mean(0)  # noqa: E731
+    else:
+        mean = lambda d: torch.tensordot(sample_weight, d, dims=1)  # noqa: E731
+    new_weights = DeadZoneWeights(weights.w_in + d_w_in, weights.w_ctx + mean(d_w_ctx), weights.w_out + mean(d_w_out))
+    new_deltas = DeadZoneDeltas(deltas.out + mean(d_out), deltas.inp + mean(d_inp), deltas.ctx + mean(d_ctx))
     return new_weights, new_deltas
 
 
@@ -207,12 +217,17 @@ class DeadZone(torch.optim.Optimizer):
             self._update_group(group, tr)
         return torch.stack([0.5 * tr.error.square().mean() for tr in traces]).mean()
 
-    def _update_group(self, group: dict[str, Any], trace: DeadZoneTrace) -> None:
+    def group_deltas(self, group: dict[str, Any]) -> DeadZoneDeltas:
+        """The dead zones of ``group`` (its state tensors, created at ``delta_init`` on first use)."""
         w_in, w_ctx, w_out = group["params"]
         for p, shape in ((w_out, w_out.shape[:1]), (w_in, w_in.shape[:1]), (w_ctx, w_ctx.shape[:2])):
             if "delta" not in self.state[p]:
                 self.state[p]["delta"] = torch.full(shape, group["delta_init"], dtype=p.dtype, device=p.device)
-        deltas = DeadZoneDeltas(self.state[w_out]["delta"], self.state[w_in]["delta"], self.state[w_ctx]["delta"])
+        return DeadZoneDeltas(self.state[w_out]["delta"], self.state[w_in]["delta"], self.state[w_ctx]["delta"])
+
+    def _update_group(self, group: dict[str, Any], trace: DeadZoneTrace) -> None:
+        w_in, w_ctx, w_out = group["params"]
+        deltas = self.group_deltas(group)
         weights, deltas = dead_zone_update(
             DeadZoneWeights(w_in, w_ctx, w_out), deltas, trace,
             lr_out=group["lr_out"], lr_in=group["lr_in"], lr_ctx=group["lr_ctx"], lr_delta=group["lr_delta"],

@@ -75,6 +75,11 @@ class TrainConfig(ModelConfig):
     # the array as prepared (fitted normalisation and skip term, before any epoch) is the first
     # candidate for best.pt (epoch 0), so training must beat it on validation to replace it
     select_initial: bool = True
+    # run each time step (dead-zone members: cascade, errors and update; autograd members and every
+    # evaluation: the cascade) as one torch.compile-d function: the same rules, weights equal to
+    # rounding; pays a compile of tens of seconds per process, so it helps long runs only
+    # (docs/training.md; bench/bench_train.py measures both)
+    compile: bool = False
 
     def validate(self) -> None:
         if self.epochs < 0:

@@ -54,6 +54,7 @@ from hcdrnn.optim import ChaosAnnealer, DeadZone, dead_zone_array_epoch, dead_zo
 from hcdrnn.train.checkpoint import FORMAT_VERSION, normalisation_of, remove_stale_temps, save_checkpoint
 from hcdrnn.train.config import TrainConfig
 from hcdrnn.train.events import open_summary_writer
+from hcdrnn.train.fast import evaluate_splits, run_steps
 
 __all__ = [
     "Trainer",
@@ -216,13 +217,14 @@ def train_epoch(trainer: Trainer, windows: Sequence[Windows], order: Sequence[in
         w = windows[i]
         steps = w.forces.shape[1]
         if trainer.dead_zone:
-            e = dead_zone_array_epoch(array, trainer.optimizer, w, teacher_forcing=cfg.teacher_forcing) * steps  # (G,)
+            e = dead_zone_array_epoch(array, trainer.optimizer, w, teacher_forcing=cfg.teacher_forcing,
+                                      compiled=cfg.compile) * steps  # (G,)
             err_sum = e if err_sum is None else err_sum + e
             loss_sum += float((e / steps).pow(2).mean()) * steps  # (mean |e|)² proxy, network units
         else:
             trainer.optimizer.zero_grad(set_to_none=True)
             teacher = w.target if cfg.teacher_forcing else None
-            pred, _ = array(w.pose_hist, w.force_hist, w.forces, teacher=teacher)  # (1, T, H_p, n_out)
+            pred = run_steps(array, w, teacher=teacher, compiled=cfg.compile)  # (1, T, H_p, n_out)
             loss = _network_mse(array, pred, w.target)
             loss.backward()
             trainer.optimizer.step()
@@ -251,7 +253,8 @@ def _train_epoch_streams(trainer: Trainer, windows: Sequence[Windows]) -> dict[s
         err_sum, loss_sum = None, 0.0
         for start in range(0, len(chunks), cfg.streams):  # one batch unless cfg.chunk is set small
             batch, valid = stack_streams(chunks[start : start + cfg.streams])
-            e = dead_zone_array_epoch(array, trainer.optimizer, batch, teacher_forcing=cfg.teacher_forcing, lengths=valid)
+            e = dead_zone_array_epoch(array, trainer.optimizer, batch, teacher_forcing=cfg.teacher_forcing, lengths=valid,
+                                      compiled=cfg.compile)
             n = sum(valid)
             err_sum = e * n if err_sum is None else err_sum + e * n
             loss_sum += float(e.pow(2).mean()) * n  # (mean |e|)² proxy, network units
@@ -263,7 +266,7 @@ def _train_epoch_streams(trainer: Trainer, windows: Sequence[Windows]) -> dict[s
         mask = _valid_mask(valid, batch.forces.shape[1], batch.forces.device)  # (B, T)
         trainer.optimizer.zero_grad(set_to_none=True)
         teacher = batch.target if cfg.teacher_forcing else None
-        pred, _ = array(batch.pose_hist, batch.force_hist, batch.forces, teacher=teacher)  # (B, T, H_p, n_out)
+        pred = run_steps(array, batch, teacher=teacher, compiled=cfg.compile)  # (B, T, H_p, n_out)
         se = (((batch.target - pred) / (array.pose_scale * array.target_scale)) ** 2).mean(dim=(-2, -1))  # (B, T)
         loss = (se * mask).sum() / mask.sum()
         loss.backward()
@@ -353,9 +356,10 @@ def _scalar_hparams(config: dict[str, Any]) -> dict[str, Any]:
 
 
 def _log_epoch(writer: Any, epoch: int, metrics: dict[str, Any], trainer: Trainer, a: float | None,
-               example: Windows | None) -> None:
+               example: tuple[Windows, Tensor] | None) -> None:
     """Scalars (MSE per split, step and output; loss; a; dead zones; weight norms), weight
-    histograms, and a figure of prediction against truth on ``example`` (a test trajectory)."""
+    histograms, and a figure of prediction against truth on ``example`` (a test trajectory's windows
+    and the predictions the epoch's evaluation made of it)."""
     array = trainer.array
     for split in ("train", "val", "test"):
         mse = metrics.get(f"{split}_mse_table")
@@ -376,19 +380,18 @@ def _log_epoch(writer: Any, epoch: int, metrics: dict[str, Any], trainer: Traine
         if delta is not None:
             writer.add_scalar(f"dead_zone/{name}", float(delta.mean()), epoch)
     if example is not None:
-        writer.add_figure("test/prediction", _prediction_figure(array, example), epoch)
+        writer.add_figure("test/prediction", _prediction_figure(*example), epoch)
 
 
-@torch.no_grad()
-def _prediction_figure(array: PredictorArray, w: Windows):
-    """One- and H_p-step-ahead predictions against the truth on one trajectory, per pose axis."""
+def _prediction_figure(w: Windows, pred: Tensor):
+    """One- and H_p-step-ahead predictions ``pred (T, H_p, 6)`` against the truth on one trajectory
+    (windows ``(1, T, …)``), per pose axis."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    pred, _ = array(w.pose_hist, w.force_hist, w.forces)  # (1, T, H_p, 6)
-    truth, pred = w.target[0].cpu(), pred[0].cpu()
+    truth, pred = w.target[0].cpu(), pred.cpu()
     fig, axes = plt.subplots(2, 3, figsize=(10, 5), sharex=True)
     for j, ax in enumerate(axes.flat):
         ax.plot(truth[:, 0, j], "k", lw=1.2, label="truth")
@@ -508,7 +511,7 @@ def run_training(
         # the array as prepared (normalisation and skip term fitted, networks untouched) is the first
         # candidate for best.pt: training must beat it on validation to replace it
         # (a non-finite MSE skips it; the divergence guard then speaks at epoch 1, naming the cause)
-        tables = [evaluate(array, w, cfg.streams) for w in (train_w, val_w, test_w)]
+        tables, _ = evaluate_splits(array, (train_w, val_w, test_w), cfg.streams, compiled=cfg.compile)
         if all(t is None or bool(torch.isfinite(t).all()) for t in tables):
             best, best_test = _selection_score(*tables[:2]), None if tables[2] is None else float(tables[2].mean())
             metrics = {"history": [], "best_val_mse": best, "best_epoch": 0, "best_test_mse": best_test,
@@ -546,7 +549,10 @@ def run_training(
                        and math.isfinite(best) else ""))
             losses = {"the training loss": stats["loss"], "the mean |e| per network": stats["mean_abs_error"]}
             check_divergence(trainer, epoch + 1, losses, cfg.max_abs_weight, good)
-            train_mse, val_mse, test_mse = (evaluate(array, w, cfg.streams) for w in (train_w, val_w, test_w))
+            # one batched pass over every split; the figure's test trajectory comes back with it
+            keep = [(2, 0)] if writer is not None and test_w else []
+            (train_mse, val_mse, test_mse), kept = evaluate_splits(
+                array, (train_w, val_w, test_w), cfg.streams, keep=keep, compiled=cfg.compile)
             check_divergence(trainer, epoch + 1, {"the train MSE": train_mse, "the validation MSE": val_mse,
                                                   "the test MSE": test_mse}, cfg.max_abs_weight, good)
             score = _selection_score(train_mse, val_mse)
@@ -565,7 +571,8 @@ def run_training(
             history.append(last)
             if writer is not None:
                 tables = {"train_mse_table": train_mse, "val_mse_table": val_mse, "test_mse_table": test_mse}
-                _log_epoch(writer, epoch + 1, {**last, **tables}, trainer, stats["a"], test_w[0] if test_w else None)
+                example = (test_w[0], kept[0]) if kept else None
+                _log_epoch(writer, epoch + 1, {**last, **tables}, trainer, stats["a"], example)
             # best_test_mse: the test MSE of the selected (best validation) epoch, reported only
             metrics = {"history": history, "best_val_mse": best, "best_epoch": best_epoch, "best_test_mse": best_test}
             ckpt = _checkpoint(config, trainer, epoch + 1, {**metrics, **last}, fingerprint)
