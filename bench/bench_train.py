@@ -1,31 +1,36 @@
-"""Dead-zone training throughput of the paper array: batched streams vs a one-network-at-a-time loop.
+"""Training throughput, eager against compiled (``[train] compile = true``), in one run.
 
-Prints network-sample updates per second (one dead-zone update of one network from one sample counts
-as one) for the whole ``predictor_array_paper`` (H_p = 3, six outputs, n = 7: G = 18 networks):
+1. **Dead-zone steps** of the control array (the ``[model]`` of ``configs/hcdrnn_hp10.toml``: H_p = 10,
+   six outputs, n = 7, all pose lags: G = 60 networks) at ``B`` streams: network-sample updates per
+   second (one dead-zone update of one network from one sample counts as one), from thread CPU time,
+   for :func:`~hcdrnn.optim.dead_zone_array_epoch` eager and compiled, the ratio, and the compile
+   time (wall and thread) of the compiled step's first call.
+2. With ``--data``: **epochs** of the config (``--epochs``, default 2) by
+   :func:`~hcdrnn.train.run_training` with TensorBoard (so the per-epoch figure is drawn), eager
+   then compiled, each split into training (``train_epoch``), evaluation of every split, logging
+   (the figure included), and ``fit_skip`` (once per run), wall and thread CPU seconds. The
+   compiled run's first epoch holds its compile.
 
-* **loop**: the baseline a direct transcription of the paper gives: per sample, per network, run that
-  one network (``member.step`` on its group) and apply the same kernel
-  (:func:`~hcdrnn.optim.dead_zone_update`) to its weights alone (G = 1, B = 1);
-* **batched**: :func:`~hcdrnn.optim.dead_zone_array_epoch` over ``B`` independent streams, one kernel
-  call per time step for all 18 networks and ``B`` samples (what ``[train] streams = B`` runs);
+One thread (``torch.set_num_threads(1)``) unless ``--threads`` says otherwise. The timings wrap the
+functions by name in :mod:`hcdrnn.train.loop`, so the same script times an older checkout too.
 
-and the ratio. One thread (``torch.set_num_threads(1)``) unless ``--threads`` says otherwise.
-
-    python bench/bench_train.py [--streams 1 32 128] [--steps 200] [--loop-samples 40]
+    python bench/bench_train.py [--streams 1 32] [--steps 200] [--data data/stewart.h5] [--epochs 2]
+                                [--config configs/hcdrnn_hp10.toml] [--no-compiled]
 """
 
 from __future__ import annotations
 
+import functools
+import tempfile
 import time
+from pathlib import Path
 
 import torch
 
 from hcdrnn.errors import ArgumentParser, HcdrnnError, positive, report
-from hcdrnn.models import Windows, build_model
+from hcdrnn.models import PredictorArray, Windows, build_model
 from hcdrnn.optim import DeadZone, dead_zone_array_epoch, dead_zone_params
-from hcdrnn.optim.dead_zone import DeadZoneDeltas, DeadZoneTrace, DeadZoneWeights, dead_zone_update
-
-RATES = dict(lr_out=0.01, lr_in=0.01, lr_ctx=0.01, lr_delta=1e-6)
+from hcdrnn.train import load_toml, resolve_config
 
 
 def random_windows(array, batch: int, steps: int, seed: int = 0) -> Windows:
@@ -36,91 +41,129 @@ def random_windows(array, batch: int, steps: int, seed: int = 0) -> Windows:
     return Windows(r(cfg.n_y, cfg.n_outputs), r(cfg.n_u - 1, cfg.n_forces), r(cfg.hp, cfg.n_forces), r(cfg.hp, cfg.n_outputs))
 
 
-@torch.no_grad()
-def loop_baseline(array, windows: Windows, delta_init: float = 1e-4) -> int:
-    """One stream, one network at a time; returns the number of network-sample updates."""
-    cfg, member = array.config, array.member
-    n_out, hp = cfg.n_outputs, cfg.hp
-    G = hp * n_out
-    states = [member.initial_state((1,), slice(g, g + 1)) for g in range(G)]
-    deltas = [
-        DeadZoneDeltas(torch.full((1,), delta_init), torch.full((1,), delta_init), torch.full((1, member.config.hidden), delta_init))
-        for _ in range(G)
-    ]
-    updates = 0
-    for t in range(windows.forces.shape[1]):
-        w = Windows(*(x[:, t] for x in windows))  # (1, …)
-        ypast, useq = array._normalised_history(w.pose_hist, w.force_hist, w.forces)
-        target = (w.target - array.pose_mean) / array.pose_scale  # (1, H_p, n_out)
-        for k in range(hp):
-            x_level = array._level_inputs(ypast, useq, k)  # (1, n_out, m)
-            extrap = array._extrapolate(ypast)  # (1, n_out)
-            preds = []
-            for j in range(n_out):
-                g = k * n_out + j
-                sl = slice(g, g + 1)
-                x = x_level[:, j : j + 1]  # (1, 1, m)
-                before = states[g]
-                out, after = member.step(x, before, sl)  # (1, 1)
-                pred = extrap[:, j : j + 1] + array.target_scale[j] * out
-                e = (target[:, k, j : j + 1] - pred) / array.target_scale[j]  # (1, 1)
-                trace = DeadZoneTrace.from_step(e, x, before, after)
-                wts, deltas[g] = dead_zone_update(
-                    DeadZoneWeights(member.w_in[sl], member.w_ctx[sl], member.w_out[sl]), deltas[g], trace, **RATES
-                )
-                member.w_in[sl], member.w_ctx[sl], member.w_out[sl] = wts
-                states[g] = after
-                preds.append(pred)
-                updates += 1
-            ypast = torch.cat([ypast, torch.cat(preds, -1).unsqueeze(-2)], dim=-2)
-    return updates
+def clocks() -> tuple[float, float]:
+    return time.perf_counter(), time.thread_time()
+
+
+def since(start: tuple[float, float]) -> tuple[float, float]:
+    wall, cpu = clocks()
+    return wall - start[0], cpu - start[1]
+
+
+def step_rates(config: dict, streams: list[int], steps: int, repeats: int, compiled_too: bool) -> None:
+    torch.manual_seed(0)
+    array = build_model(config["model_name"], **config["model"])
+    g = array.member.w_in.shape[0]
+    print(f"{config['model_name']} {config['model']['member']}: G = {g} networks (H_p={array.config.hp}, "
+          f"n={array.member.config.hidden}, m={array.config.n_inputs})")
+    for b in streams:
+        w = random_windows(array, b, steps, seed=b)
+        rates = {}
+        for compiled in (False, True) if compiled_too else (False,):
+            opt = DeadZone(dead_zone_params(array.member))
+            kw = {"compiled": True} if compiled else {}  # (an older checkout has no such argument)
+            start = clocks()
+            dead_zone_array_epoch(array, opt, Windows(*(x[:, :2] for x in w)), **kw)  # warm-up / compile
+            first = since(start)
+            best = float("inf")
+            for _ in range(repeats):
+                start = clocks()
+                dead_zone_array_epoch(array, opt, w, **kw)
+                best = min(best, since(start)[1])
+            rates[compiled] = g * b * steps / best
+            extra = f"  first call {first[0]:.1f} s wall, {first[1]:.1f} s thread (the compile)" if compiled else ""
+            print(f"  B = {b:>3} {'compiled' if compiled else 'eager':<9} {rates[compiled]:>12,.0f} network-sample "
+                  f"updates/s ({best / steps * 1e3:.3f} ms/step){extra}")
+        if compiled_too:
+            print(f"  B = {b:>3} compiled / eager = {rates[True] / rates[False]:.2f}x")
+
+
+class PhaseTimer:
+    """Wall and thread seconds of every call of the wrapped functions, per phase."""
+
+    def __init__(self) -> None:
+        self.calls: dict[str, list[tuple[float, float]]] = {}
+
+    def wrap(self, owner, name: str, phase: str) -> None:
+        fn = getattr(owner, name)
+
+        @functools.wraps(fn)
+        def timed(*args, **kwargs):
+            start = clocks()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.calls.setdefault(phase, []).append(since(start))
+
+        setattr(owner, name, timed)
+        self._undo.append((owner, name, fn))
+
+    def __enter__(self) -> PhaseTimer:
+        self._undo: list = []
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for owner, name, fn in reversed(self._undo):
+            setattr(owner, name, fn)
+
+
+def epoch_split(config: dict, data: str, epochs: int, compiled: bool) -> None:
+    from hcdrnn.data import load_dataset
+    from hcdrnn.train import loop
+
+    train_cfg = {**config["train"], "epochs": epochs}
+    if "compile" in train_cfg or compiled:
+        train_cfg["compile"] = compiled
+    cfg = {**config, "train": train_cfg}
+    dataset = load_dataset(data)
+    evaluator = "evaluate_splits" if hasattr(loop, "evaluate_splits") else "evaluate"
+    with tempfile.TemporaryDirectory() as tmp, PhaseTimer() as timer:
+        timer.wrap(loop, "train_epoch", "train")
+        timer.wrap(loop, evaluator, "eval")
+        timer.wrap(loop, "_log_epoch", "log+figure")
+        timer.wrap(PredictorArray, "fit_skip", "fit_skip")
+        start = clocks()
+        loop.run_training(cfg, dataset, Path(tmp) / "run", Path(tmp) / "tb", progress=False)
+        total = since(start)
+    c = timer.calls
+    per_epoch = 1 if evaluator == "evaluate_splits" else 3  # evaluate: one call per split (train, val, test)
+    first_eval = len(c["eval"]) - per_epoch * epochs  # select_initial's evaluation before epoch 1
+    mode = "compiled" if compiled else "eager"
+    print(f"  {mode}: {epochs} epochs in {total[0]:.1f} s wall, {total[1]:.1f} s thread "
+          f"(fit_skip {sum(x[0] for x in c.get('fit_skip', [])):.2f} s wall, "
+          f"evaluation before epoch 1 {sum(x[0] for x in c['eval'][:first_eval]):.2f} s wall)")
+    for e in range(epochs):
+        ev = c["eval"][first_eval + e * per_epoch : first_eval + (e + 1) * per_epoch]
+        parts = {"train": c["train"][e], "eval": tuple(map(sum, zip(*ev))), "log+figure": c["log+figure"][e]}
+        wall = sum(p[0] for p in parts.values())
+        text = ", ".join(f"{k} {v[0]:.2f}/{v[1]:.2f}" for k, v in parts.items())
+        print(f"    epoch {e + 1}: {wall:.2f} s wall ({text}; wall/thread s)")
 
 
 def main(argv: list[str] | None = None) -> int:
     p = ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--streams", type=positive(int), nargs="+", default=[1, 32, 64, 128])
-    p.add_argument("--steps", type=positive(int), default=200, help="time steps of the batched runs")
-    p.add_argument("--loop-samples", type=positive(int), default=40, help="samples of the loop baseline")
-    p.add_argument("--threads", type=positive(int), default=1)
+    p.add_argument("--config", default="configs/hcdrnn_hp10.toml", help="run config (its [model] is benched)")
+    p.add_argument("--streams", type=positive(int), nargs="+", default=[1, 32])
+    p.add_argument("--steps", type=positive(int), default=200, help="time steps of the dead-zone runs")
     p.add_argument("--repeats", type=positive(int), default=3, help="best of this many runs")
+    p.add_argument("--data", default=None, help="dataset for the epoch split (omit: step rates only)")
+    p.add_argument("--epochs", type=positive(int), default=2)
+    p.add_argument("--no-compiled", action="store_true", help="eager only (e.g. an older checkout)")
+    p.add_argument("--threads", type=positive(int), default=1)
     args = p.parse_args(argv)
     try:
-        bench(args)
+        torch.set_num_threads(args.threads)
+        file_cfg = load_toml(args.config)
+        config = resolve_config(file_cfg.pop("model_name", "predictor_array"), file_cfg, {})
+        print(f"torch {torch.__version__}, {args.threads} thread(s), {args.config}")
+        step_rates(config, args.streams, args.steps, args.repeats, not args.no_compiled)
+        if args.data is not None:
+            print(f"epochs of {args.config} on {args.data}:")
+            for compiled in (False, True) if not args.no_compiled else (False,):
+                epoch_split(config, args.data, args.epochs, compiled)
     except HcdrnnError as exc:
         return report(exc)
     return 0
-
-
-def bench(args) -> None:
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
-    array = build_model("predictor_array_paper")
-    G = array.config.hp * array.config.n_outputs
-    print(f"predictor_array_paper: G = {G} networks (H_p={array.config.hp}, n_out={array.config.n_outputs}, "
-          f"n={array.member.config.hidden}, m={array.config.n_inputs}), torch {torch.__version__}, {args.threads} thread(s)")
-
-    w = random_windows(array, 1, args.loop_samples)
-    loop_baseline(array, Windows(*(x[:, :2] for x in w)))  # warm-up
-    best = float("inf")
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        n = loop_baseline(array, w)
-        best = min(best, time.perf_counter() - t0)
-    loop_rate = n / best
-    print(f"{'loop (1 network, 1 sample at a time)':<40} {loop_rate:>12,.0f} network-sample updates/s")
-
-    for b in args.streams:
-        optimizer = DeadZone(dead_zone_params(array.member))
-        w = random_windows(array, b, args.steps, seed=b)
-        dead_zone_array_epoch(array, optimizer, Windows(*(x[:, :3] for x in w)))  # warm-up
-        best = float("inf")
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            dead_zone_array_epoch(array, optimizer, w)
-            best = min(best, time.perf_counter() - t0)
-        rate = G * b * args.steps / best
-        print(f"{f'batched, B = {b} streams':<40} {rate:>12,.0f} network-sample updates/s"
-              f"  ({best / args.steps * 1e3:.2f} ms/step, {rate / loop_rate:,.1f}x loop)")
 
 
 if __name__ == "__main__":

@@ -138,7 +138,8 @@ def _kill_at(module, name, nth, when="before", match=""):
 
 KILL_POINTS = {
     "mid-training": KILL_AT + '_kill_at("hcdrnn.optim.array", "dead_zone_array_step", 3)',  # 3rd dead-zone step
-    "mid-evaluation": KILL_AT + '_kill_at("hcdrnn.train.loop", "evaluate", 2)',  # the epoch's 2nd evaluation
+    # inside the epoch's one batched evaluation of every split (evaluate_splits -> run_steps)
+    "mid-evaluation": KILL_AT + '_kill_at("hcdrnn.train.fast", "run_steps", 1)',
     "events-not-flushed": KILL_AT + '_kill_at("hcdrnn.train.loop", "_log_epoch", 1, "after")',
     "before-last-pt": KILL_AT + '_kill_at("hcdrnn.train.loop", "save_checkpoint", 1, match="last.pt")',
     "after-last-pt": KILL_AT + '_kill_at("hcdrnn.train.loop", "save_checkpoint", 1, "after", match="last.pt")',

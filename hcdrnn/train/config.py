@@ -78,7 +78,7 @@ class TrainConfig(ModelConfig):
     # run each time step (dead-zone members: cascade, errors and update; autograd members and every
     # evaluation: the cascade) as one torch.compile-d function: the same rules, weights equal to
     # rounding; pays a compile of tens of seconds per process, so it helps long runs only
-    # (docs/training.md; bench/bench_train.py measures both)
+    # (docs/models.md "Training speed"; bench/bench_train.py measures both)
     compile: bool = False
 
     def validate(self) -> None:
