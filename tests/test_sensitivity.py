@@ -104,21 +104,26 @@ def test_member_without_fast_path_falls_back_to_autograd():
 
 @pytest.mark.parametrize("solver", ["gauss_newton", "paper"])
 def test_fast_and_autograd_solvers_agree_in_closed_loop(solver):
-    """A few controller steps (batch of 2) with the fast path and with autograd give the same forces."""
+    """A few controller steps (batch of 2, binding box and rate limits, a disturbance estimate and a
+    reference trajectory on one row) with the fast path and the NumPy solver, the fast path and the
+    torch solver, and autograd give the same forces."""
     array = random_array("hcdrnn", "all", hp=4, seed=3)
     runs = []
-    for fast in (True, False):
+    for fast, fast_solver in ((True, True), (True, False), (False, False)):
         pred = random_context(array)
         pred.reset(2)
-        problem = NMPCProblem(pred, hp=4, hu=2, solver=solver, iterations=2, fast=fast)
-        ctrl = NMPCController(problem, initial_force=torch.full((2, 6), 8.0, dtype=D))
+        problem = NMPCProblem(pred, hp=4, hu=2, solver=solver, iterations=2, fast=fast, fast_solver=fast_solver,
+                              u_min=6.0, u_max=10.5, du_max=0.6, y_scale=0.05)
+        ctrl = NMPCController(problem, initial_force=torch.full((2, 6), 8.0, dtype=D), disturbance_gain=0.3,
+                              reference_smoothing=[0.0, 0.5])
         g = torch.Generator().manual_seed(4)
         pose = array.pose_mean + 0.05 * torch.randn(2, 6, generator=g, dtype=D)
         out = []
-        for i in range(4):
-            ref = (pose + 0.01 * (i + 1)).unsqueeze(1).repeat(1, 5, 1)
+        for i in range(6):
+            ref = (pose + 0.3 * (i + 1)).unsqueeze(1).repeat(1, 5, 1)
             m = Measurement(0.01 * i, pose + 0.001 * i, torch.zeros(2, 6, dtype=D), torch.full((2, 6), 8.0, dtype=D))
-            u, _ = ctrl.step(m, ReferenceWindow(ref, torch.zeros_like(ref), torch.zeros_like(ref)))
+            u, info = ctrl.step(m, ReferenceWindow(ref, torch.zeros_like(ref), torch.zeros_like(ref)))
+            assert not info.fallback
             out.append(u)
         runs.append(torch.stack(out))
-    assert (runs[0] - runs[1]).abs().max() <= 1e-9
+    assert (runs[0] - runs[2]).abs().max() <= 1e-9 and (runs[1] - runs[2]).abs().max() <= 1e-9

@@ -59,6 +59,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -112,6 +113,8 @@ class NMPCProblem:
     # is fixed_forces=(2, 3, 4, 5, 6) (docs/paper.md §6); empty: all six forces are decision variables
     fixed_forces: Sequence[int] = ()
     fast: bool = True  # Ŷ and ∂Ŷ/∂U through the predictor's fast path where it has one (else autograd)
+    # on the fast path, the whole solve in NumPy (:class:`_NumpySolver`); False: the torch solvers (the reference)
+    fast_solver: bool = True
     _bounds: dict = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -261,6 +264,11 @@ class NMPCProblem:
             ``(B, H_u, 6)`` warm start (default: ``u(t−1)`` held); projected first.
         """
         start = time.perf_counter()
+        if self.fast and self.fast_solver and callable(getattr(self.predictor, "linearise", None)):
+            out = _NumpySolver.of(self).solve(reference, u_prev, initial_guess)
+            if out is not None:  # None: the predictor has no fast path in its set-up, or a singular system
+                U, Y, cost, iterations, converged, outside = out
+                return NMPCResult(U, Y, cost, iterations, converged, time.perf_counter() - start, outside)
         R = reference.to(self.dtype)
         u_prev = self.clip_previous(u_prev)
         U = u_prev.unsqueeze(1).repeat(1, self.hu, 1) if initial_guess is None else initial_guess.to(self.dtype)
@@ -596,3 +604,258 @@ class NMPCController:
                    "output_violations": 0 if result is None else result.output_violations},
         )
         return forces, info
+
+
+class _NumpySolver:
+    """The solvers of :class:`NMPCProblem` in NumPy, for predictors with a fast path (``linearise``).
+
+    The same algorithms as the torch methods (the reference, ``fast_solver=False``), step for step:
+    :meth:`project`, :meth:`residuals`, the residual Jacobian, the Gauss–Newton iteration with its
+    line search (the backtracks as one batch), the active-set solve (same working sets, null-space
+    projector and multipliers) and the paper's update; a few dozen NumPy calls per iteration instead of
+    hundreds of torch ops. One change of order: ``A = Q₀R₀`` once per iteration, so each round's
+    least squares is on ``R₀`` (``H_u·6`` rows) instead of ``A``, by QR (NumPy's batched ``qr``; the
+    reference: ``torch.linalg.lstsq``). They agree to rounding (``tests/test_fast_solver.py``: 1e−10 in
+    U, Ŷ and J, the same active limits, iterations and convergence flags, on random problems with
+    binding box, rate and output limits, B = 1 and B > 1, fixed legs, both solvers, arrays and ARX).
+    """
+
+    def __init__(self, problem: NMPCProblem) -> None:
+        b = problem._bounds
+        self.problem = problem
+        to = lambda t: t.numpy().copy()  # noqa: E731
+        self.u_min, self.u_max, self.du_max = to(b["u_min"]), to(b["u_max"]), to(b["du_max"])
+        self.y_min, self.y_max = to(b["y_min"]), to(b["y_max"])
+        self.held = ~b["free"].numpy()  # (6,) legs held at u(t−1)
+        self.seed = b["seed"]  # ∂F/∂U (H_p·6, H_u·6)
+        self.idx = np.minimum(np.arange(problem.hp), problem.hu - 1)  # expand: rows of U per predictor row
+        self.dtype = self.u_min.dtype
+        n = problem.hu * 6
+        k = problem._structure(n, problem.dtype)
+        self.C = k["C"].numpy()  # (2n, n): rates, then box
+        self.D = k["D"].numpy()
+        self.du, self.lo_u, self.hi_u = (k[key].numpy() for key in ("du", "u_min", "u_max"))
+        self.use = k["use"].numpy()
+        self.cols = np.tile(b["free"].numpy(), problem.hu).astype(self.dtype)  # free columns of A
+        self.eye = np.eye(n, dtype=self.dtype)
+        self.CCt = k["CCt"].numpy()
+
+    @staticmethod
+    def of(problem: NMPCProblem) -> "_NumpySolver":
+        solver = problem._bounds.get("numpy")
+        if solver is None:
+            solver = problem._bounds["numpy"] = _NumpySolver(problem)
+        return solver
+
+    # ------------------------------------------------------------------ pieces (NumPy twins of the torch ones)
+    def linearise(self, U: np.ndarray, jacobian: bool = True):
+        return self.problem.predictor.linearise(U[..., self.idx, :], self.seed if jacobian else None)
+
+    def clip_previous(self, u_prev: np.ndarray) -> np.ndarray:
+        return np.minimum(np.maximum(np.nan_to_num(u_prev, nan=0.0), self.u_min), self.u_max)
+
+    def project(self, U: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """:meth:`NMPCProblem.project` of ``U (..., B, H_u, 6)``."""
+        out, prev = np.empty(np.broadcast_shapes(U.shape, u_prev.shape[:-1] + (1, 6)), dtype=U.dtype), u_prev
+        for j in range(U.shape[-2]):
+            lo, hi = np.maximum(self.u_min, prev - self.du_max), np.minimum(self.u_max, prev + self.du_max)
+            u = U[..., j, :]
+            u = np.where(np.isnan(u) | self.held, prev, u)
+            prev = out[..., j, :] = np.minimum(np.maximum(u, lo), hi)
+        return out
+
+    def residuals(self, U: np.ndarray, Y: np.ndarray, R: np.ndarray, u_prev: np.ndarray):
+        """:meth:`NMPCProblem.residuals` with leading axes: ``r (..., B, m)`` and the active mask (..., B, H_p·6)."""
+        p = self.problem
+        lead = Y.shape[:-2]
+        e = (R - Y) / p.y_scale * math.sqrt(p.rho1)
+        full = np.concatenate([np.broadcast_to(u_prev[..., None, :], (*U.shape[:-2], 1, 6)), U], -2)
+        du = np.diff(full, axis=-2) / p.u_scale * math.sqrt(p.rho2)
+        above, below = np.maximum(Y - self.y_max, 0.0), np.maximum(self.y_min - Y, 0.0)
+        w = (above - below) / p.y_scale * math.sqrt(p.rho_y)
+        active = ((above > 0) | (below > 0)).reshape(*lead, -1)
+        return np.concatenate([e.reshape(*lead, -1), du.reshape(*lead, -1), w.reshape(*lead, -1)], -1), active
+
+    def cost(self, U, Y, R, u_prev) -> np.ndarray:
+        r = self.residuals(U, Y, R, u_prev)[0]
+        return np.einsum("...i,...i->...", r, r)
+
+    def residual_jacobian(self, jac: np.ndarray, active: np.ndarray) -> np.ndarray:
+        p = self.problem
+        n = jac.shape[-1]
+        a_e = -math.sqrt(p.rho1) / p.y_scale * jac
+        a_d = np.broadcast_to(math.sqrt(p.rho2) / p.u_scale * self.D, (jac.shape[0], n, n))
+        a_w = math.sqrt(p.rho_y) / p.y_scale * active[..., None].astype(jac.dtype) * jac
+        a = np.concatenate([a_e, a_d, a_w], 1)
+        return a * self.cols if p.fixed_forces else a
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, reference: Tensor, u_prev: Tensor, initial_guess: Tensor | None):
+        """``(U, Y, cost, iterations, converged, outside)`` as torch, or None where the fast path does not apply."""
+        p = self.problem
+        R = reference.detach().to(p.dtype).numpy()
+        u = self.clip_previous(u_prev.detach().to(p.dtype).numpy())
+        U = np.repeat(u[:, None], p.hu, 1) if initial_guess is None else initial_guess.detach().to(p.dtype).numpy()
+        U = self.project(U, u)
+        try:
+            run = self.paper if p.solver == "paper" else self.gauss_newton
+            out = run(U, R, u)
+        except np.linalg.LinAlgError:  # a singular working set: the torch reference copes with it
+            return None
+        if out is None:
+            return None
+        U, Y, iterations, converged = out
+        cost = self.cost(U, Y, R, u)
+        outside = int(((Y > self.y_max) | (Y < self.y_min)).sum())
+        t = torch.from_numpy
+        return t(U), t(Y), t(cost), iterations, t(converged), outside
+
+    def paper(self, U, R, u_prev):
+        p = self.problem
+        gain = p.eta / (1.0 + p.eta * p.rho2)
+        converged = np.zeros(U.shape[0], dtype=bool)
+        for it in range(1, p.iterations + 1):
+            out = self.linearise(U)
+            if out is None:
+                return None
+            Y, jac = out
+            e = ((R - Y) / p.y_scale).reshape(U.shape[0], -1)
+            w = ((np.maximum(Y - self.y_max, 0.0) - np.maximum(self.y_min - Y, 0.0)) / p.y_scale).reshape(U.shape[0], -1)
+            js = jac * (p.u_scale / p.y_scale)
+            step = gain * (js.transpose(0, 2, 1) @ (p.rho1 * e - p.rho_y * w)[..., None])[..., 0]
+            new = self.project(U + p.u_scale * step.reshape(U.shape), u_prev)
+            converged = np.abs(new - U).reshape(U.shape[0], -1).max(1) <= p.tol
+            U = new
+            if converged.all():
+                break
+        return U, self.linearise(U, jacobian=False)[0], it, converged
+
+    def active_set_step(self, U, r, A, u_prev, rounds):
+        """:meth:`NMPCProblem._active_set_step` (the least squares of a round on ``R₀``, class doc)."""
+        p = self.problem
+        batch, n = A.shape[0], A.shape[-1]
+        dt, C, use = A.dtype, self.C, self.use
+        Uf = U.reshape(batch, n)
+        v = Uf.copy()
+        v[:, 6:] -= Uf[:, :-6]
+        v[:, :6] -= u_prev  # D U − [u(t−1); 0]
+        lo = np.minimum(np.concatenate([-self.du - v, self.lo_u - Uf], 1), 0.0)
+        hi = np.maximum(np.concatenate([self.du - v, self.hi_u - Uf], 1), 0.0)
+        rel = max(1e-12, 64 * np.finfo(dt).eps)
+        scale = 1.0 + np.maximum(np.abs(Uf).max(1), np.abs(u_prev).max(1))[:, None]
+        At = A.transpose(0, 2, 1)
+        g0 = (At @ r[..., None])[..., 0]
+        H = At @ A + p.damping * self.eye
+        slope = g0 @ C.T
+        state = np.where(use & (lo >= -rel * scale) & (slope > 0), -1, 0)
+        state = np.where(use & (hi <= rel * scale) & (lo < -rel * scale) & (slope < 0), 1, state)
+        grounded = np.ones((batch, 6), dtype=bool)
+        for j in range(n // 6):
+            rate, box = slice(6 * j, 6 * j + 6), slice(n + 6 * j, n + 6 * j + 6)
+            grounded = grounded & (state[:, rate] != 0)
+            state[:, box] = np.where(grounded, 0, state[:, box])
+            grounded = grounded | (state[:, box] != 0)
+        # ‖r + A δ‖² = ‖Q₀ᵀr + R₀ δ‖² + const (A = Q₀R₀): each round's least squares on R₀ (n rows), not A
+        Q0, R0 = np.linalg.qr(A)
+        b0 = (Q0.transpose(0, 2, 1) @ r[..., None])[..., 0]
+        lm = np.broadcast_to(math.sqrt(p.damping) * self.eye, (batch, n, n))
+        zeros = np.zeros((batch, n, 1), dtype=dt)
+        delta = np.zeros((batch, n), dtype=dt)
+        c = np.zeros((batch, 2 * n), dtype=dt)  # C δ
+        done = np.zeros(batch, dtype=bool)
+        diag = np.arange(2 * n)
+        for _ in range(rounds):
+            work = state != 0
+            wf = work.astype(dt)
+            Cm = C * wf[..., None]  # working rows; the others 0
+            G = self.CCt * (wf[:, :, None] * wf[:, None, :])
+            G[:, diag, diag] += 1.0 - wf  # C_W C_Wᵀ, 1 off it
+            target = np.where(state < 0, lo, np.where(state > 0, hi, 0.0))
+            X = np.linalg.solve(G, np.concatenate([Cm, target[..., None]], -1))
+            GC = X[..., :n]
+            CmT = Cm.transpose(0, 2, 1)
+            P = self.eye - CmT @ GC  # projector onto the null space of C_W
+            dp = (CmT @ X[..., n:])[..., 0]  # C_W δ_p = the bounds
+            # y = argmin ‖R₀ P y + b₀ + R₀ δ_p‖² + λ‖y‖², by QR of the stacked system
+            Q1, R1 = np.linalg.qr(np.concatenate([R0 @ P, lm], 1))
+            rhs = -(Q1.transpose(0, 2, 1) @ np.concatenate([(b0 + (R0 @ dp[..., None])[..., 0])[..., None], zeros], 1))
+            y = np.linalg.solve(R1, rhs)[..., 0]
+            p_ = dp + (P @ y[..., None])[..., 0] - delta  # towards the working set's minimiser
+            q = p_ @ C.T
+            eps = rel * (1.0 + np.abs(p_).max(1, keepdims=True))
+            room = np.maximum(np.where(q < 0, c - lo, hi - c), 0.0)
+            cand = use & (state == 0) & (np.abs(q) > eps)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.where(cand, room / np.maximum(np.abs(q), eps), np.inf)
+            block = ratio.argmin(1)
+            alpha = ratio[np.arange(batch), block]
+            blocked = (alpha < 1) & ~done
+            alpha = np.where(done, 0.0, np.minimum(alpha, 1.0))[:, None]
+            delta, c = delta + alpha * p_, c + alpha * q
+            hit = (diag == block[:, None]) & blocked[:, None]
+            state = np.where(hit, np.where(q < 0, -1, 1), state)
+            grad = g0 + (H @ delta[..., None])[..., 0]
+            wrong = state * (GC @ grad[..., None])[..., 0]  # > 0: wrongly signed
+            drop = wrong.argmax(1)
+            worst = wrong[np.arange(batch), drop]
+            check = ~blocked & ~done
+            release = check & (worst > max(1e-9, 1e3 * np.finfo(dt).eps) * (1.0 + np.abs(grad).max(1)))
+            state = np.where((diag == drop[:, None]) & release[:, None], 0, state)
+            done = done | (check & ~release)
+            if done.all():
+                break
+        return self.project(U + delta.reshape(U.shape), u_prev) - U
+
+    def gauss_newton(self, U, R, u_prev):
+        p = self.problem
+        batch, n = U.shape[0], U.shape[1] * 6
+        converged = np.zeros(batch, dtype=bool)
+        Y = None
+        alphas = [0.5**i for i in range(p.max_backtracks + 1)]
+        for it in range(1, p.iterations + 1):
+            out = self.linearise(U)
+            if out is None:
+                return None
+            Y, jac = out
+            r, active = self.residuals(U, Y, R, u_prev)
+            cost0 = np.einsum("bi,bi->b", r, r)
+            A = self.residual_jacobian(jac, active)
+            ok = np.isfinite(A).reshape(batch, -1).all(1) & np.isfinite(r).all(1)
+            if not ok.all():
+                A, r = np.where(ok[:, None, None], A, 0.0), np.where(ok[:, None], r, 0.0)
+            delta = self.active_set_step(U, r, A, u_prev, rounds=4 * n)
+            full = U + delta
+            done = converged | ~ok
+            U_new, Y_new = U.copy(), Y.copy()
+            step_converged, accepted = np.zeros(batch, dtype=bool), np.zeros(batch, dtype=bool)
+            cands = [self.project(full, u_prev)]
+            preds = [self.linearise(cands[0], jacobian=False)[0]]
+            for i, alpha in enumerate(alphas):
+                if i == 1:  # the backtracks, all at once
+                    rest = self.project(U + np.asarray(alphas[1:], dtype=U.dtype)[:, None, None, None] * delta, u_prev)
+                    Yr = self.linearise(rest, jacobian=False)[0]
+                    cands += list(rest)
+                    preds += list(Yr)
+                cand, Yc = cands[i], preds[i]
+                step = (cand - U).reshape(batch, n)
+                res = r + (A @ step[..., None])[..., 0]
+                pred = cost0 - np.einsum("bi,bi->b", res, res)
+                cc = self.cost(cand, Yc, R, u_prev)
+                good = np.isfinite(cc) & (pred > 0) & (cost0 - cc >= 1e-4 * pred) & ~done & ~accepted
+                U_new, Y_new = np.where(good[:, None, None], cand, U_new), np.where(good[:, None, None], Yc, Y_new)
+                exact = (alpha == 1.0) & (np.abs(cand - full) <= 1e-12).reshape(batch, -1).all(1)
+                exact &= np.abs((cost0 - cc) - pred) <= p.tol * (1 + cost0)
+                small = np.abs(step).max(1) <= p.tol
+                step_converged |= good & (exact | small)
+                accepted |= good
+                if (accepted | done).all():
+                    break
+            stalled = ~accepted & ~done & ok
+            res = r + (A @ delta.reshape(batch, n)[..., None])[..., 0]
+            tiny = np.abs(cost0 - np.einsum("bi,bi->b", res, res)) <= p.tol * (1 + cost0)
+            converged = converged | step_converged | (stalled & tiny)
+            finished = converged | ~ok | stalled
+            U, Y = U_new, Y_new
+            if finished.all():
+                break
+        return U, Y, it, converged

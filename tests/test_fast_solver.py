@@ -1,0 +1,130 @@
+"""The NumPy solvers of the fast path (nmpc._NumpySolver) against the torch reference (fast_solver=False)."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from hcdrnn.control import LinearPredictor, NMPCProblem
+from hcdrnn.control.nmpc import _NumpySolver
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_bench_nmpc import random_array, random_context  # noqa: E402
+
+D = torch.float64
+TOL = 1e-10
+TIGHT = {"u_min": 6.0, "u_max": 10.5, "du_max": 0.6}  # so that box and rate limits bind
+
+
+def batched_context(array, batch: int, seed: int = 2):
+    """random_context with ``batch`` different rows."""
+    rows = [random_context(array, seed + i) for i in range(batch)]
+    pred = random_context(array, seed)
+    pred.reset(batch)
+    pred.pose_hist = torch.cat([r.pose_hist for r in rows])
+    pred.force_hist = torch.cat([r.force_hist for r in rows])
+    pred.state = tuple(type(s)(*(torch.cat(f) for f in zip(*(r.state[k] for r in rows)))) if s else s
+                       for k, s in enumerate(rows[0].state))
+    return pred
+
+
+def active_sets(problem: NMPCProblem, U: torch.Tensor, u_prev: torch.Tensor) -> np.ndarray:
+    """Which box and rate limits a plan touches (B, 4, H_u, 6): at u_min, u_max, −Δu_max, +Δu_max."""
+    u = problem.clip_previous(u_prev)
+    du = torch.diff(torch.cat([u.unsqueeze(1), U], 1), dim=1)
+    b, at = problem._bounds, lambda x, y: ((x - y).abs() <= 1e-8).numpy()  # noqa: E731
+    return np.stack([at(U, b["u_min"]), at(U, b["u_max"]), at(du, -b["du_max"]), at(du, b["du_max"])], 1)
+
+
+def assert_same(problem: NMPCProblem, R: torch.Tensor, u_prev: torch.Tensor, guess=None) -> np.ndarray:
+    ref = dataclasses.replace(problem, fast_solver=False).solve(R, u_prev, guess)
+    new = dataclasses.replace(problem, fast_solver=True).solve(R, u_prev, guess)
+    scale = 1 + ref.U.abs().max()
+    assert (new.U - ref.U).abs().max() <= TOL * scale
+    assert (new.Y - ref.Y).abs().max() <= TOL * (1 + ref.Y.abs().max())
+    assert ((new.cost - ref.cost).abs() <= TOL * (1 + ref.cost.abs())).all()
+    assert torch.equal(new.converged, ref.converged) and new.iterations == ref.iterations
+    assert new.output_violations == ref.output_violations
+    act = active_sets(problem, ref.U, u_prev)
+    assert (active_sets(problem, new.U, u_prev) == act).all()
+    return act
+
+
+def _targets(pred, batch: int, hp: int, seed: int, reach: float) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return pred.pose_hist[:, -1:] + reach * torch.randn(batch, hp, 6, generator=g, dtype=D)
+
+
+@pytest.mark.parametrize("fixed", [(), (2, 5)])
+@pytest.mark.parametrize("batch", [1, 3])
+@pytest.mark.parametrize("solver", ["gauss_newton", "paper"])
+def test_numpy_solver_equals_torch_on_random_array_problems(solver, batch, fixed):
+    array = random_array("hcdrnn", "all", hp=4, seed=5)
+    pred = batched_context(array, batch)
+    touched = 0
+    for case, (hu, iterations, reach) in enumerate([(2, 1, 0.5), (4, None, 0.5), (4, 3, 5.0), (1, 10, 0.05)]):
+        problem = NMPCProblem(pred, hp=4, hu=hu, solver=solver, iterations=iterations, fixed_forces=fixed,
+                              y_scale=0.05, eta=1e-3, **TIGHT)
+        R = _targets(pred, batch, 4, case, reach)
+        g = torch.Generator().manual_seed(10 + case)
+        u_prev = 8.0 + 2.0 * torch.randn(batch, 6, generator=g, dtype=D)  # some outside the box: clipped
+        guess = 8.0 + torch.randn(batch, hu, 6, generator=g, dtype=D)
+        for warm in (None, guess):
+            touched += int(assert_same(problem, R, u_prev, warm).sum())
+    assert touched > 0  # the limits did bind
+
+
+@pytest.mark.parametrize("batch", [1, 4])
+def test_numpy_solver_equals_torch_with_binding_output_bounds(batch):
+    array = random_array("drnn", "own", hp=4, seed=7)
+    pred = batched_context(array, batch, seed=9)
+    y0 = pred.pose_hist[:, -1].mean(0)
+    y_max = (float(y0[0]) + 0.01, *([float("inf")] * 5))
+    y_min = (-float("inf"), float(y0[1]) - 0.01, *([-float("inf")] * 4))
+    problem = NMPCProblem(pred, hp=4, hu=3, solver="gauss_newton", y_max=y_max, y_min=y_min, rho_y=10.0,
+                          y_scale=0.05, **TIGHT)
+    R = _targets(pred, batch, 4, 3, 0.3)
+    u_prev = torch.full((batch, 6), 8.0, dtype=D)
+    assert_same(problem, R, u_prev)
+    ref = dataclasses.replace(problem, fast_solver=False).solve(R, u_prev)
+    assert ref.output_violations > 0
+
+
+@pytest.mark.parametrize("hu", [2, 6])
+def test_numpy_solver_equals_torch_on_arx(hu):
+    g = np.random.default_rng(1)
+    A = [torch.tensor(0.9 * np.eye(6) + 0.01 * g.standard_normal((6, 6)))]
+    B = [torch.tensor(0.05 * g.standard_normal((6, 6))), torch.tensor(0.02 * g.standard_normal((6, 6)))]
+    pred = LinearPredictor(A, B, torch.zeros(6, dtype=D), hp=6)
+    pred.reset(2)
+    pred.pose_hist = torch.tensor(g.standard_normal((2, 1, 6)))
+    pred.force_hist = torch.tensor(8.0 + g.standard_normal((2, 1, 6)))
+    for solver in ("gauss_newton", "paper"):
+        problem = NMPCProblem(pred, hp=6, hu=hu, solver=solver, y_scale=0.1, **TIGHT)
+        R = torch.tensor(g.standard_normal((2, 6, 6)))
+        assert_same(problem, R, torch.tensor(8.0 + g.standard_normal((2, 6))))
+
+
+def test_numpy_active_set_step_equals_torch():
+    """The active-set solve alone, on random models (well and badly scaled) with many binding limits."""
+    g = np.random.default_rng(3)
+    pred = random_context(random_array("mlp", "own", hp=4, seed=1))
+    for trial in range(40):
+        hu, batch = int(g.integers(1, 5)), int(g.integers(1, 4))
+        fixed = () if trial % 3 else (1, 4)
+        problem = NMPCProblem(pred, hp=4, hu=hu, solver="gauss_newton", fixed_forces=fixed, **TIGHT)
+        n = 6 * hu
+        u_prev = problem.clip_previous(torch.tensor(8.0 + 2 * g.standard_normal((batch, 6))))
+        U = problem.project(torch.tensor(8.0 + 2 * g.standard_normal((batch, hu, 6))), u_prev)
+        jac = torch.tensor(10.0 ** g.uniform(-4, -1) * g.standard_normal((batch, 24, n)))
+        active = torch.tensor(g.random((batch, 24)) < 0.2)
+        A = problem._residual_jacobian(jac, active)
+        r = torch.tensor(10.0 ** g.uniform(0, 3) * g.standard_normal((batch, A.shape[1])))
+        ref = problem._active_set_step(U, r, A, u_prev, rounds=4 * n)
+        new = _NumpySolver.of(problem).active_set_step(U.numpy(), r.numpy(), A.numpy(), u_prev.numpy(), 4 * n)
+        assert np.abs(new - ref.numpy()).max() <= TOL * (1 + float(U.abs().max())), trial
