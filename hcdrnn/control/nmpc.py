@@ -563,7 +563,7 @@ class NMPCController:
         u_prev = self._previous_force(measurement)  # (B, 6), inside the box
         batch = u_prev.shape[0]
         result, error = None, ""
-        ok = torch.zeros(batch, dtype=torch.bool)
+        ok = np.zeros(batch, dtype=bool)
         if self._prime_pending:  # outside the fallback: a pre-history that does not fit is a configuration error
             p.predictor.prime(*self.prehistory)
             self._prime_pending = False
@@ -574,32 +574,38 @@ class NMPCController:
                 R = R - self._profile[:, None] * self._estimate(measurement)[:, None, :]
             warm = None if self._plan is None else torch.cat([self._plan[:, 1:], self._plan[:, -1:]], dim=1)
             result = p.solve(R, u_prev, warm)
-            finite = lambda x: torch.isfinite(x).flatten(1).all(1)  # noqa: E731
-            ok = (finite(measurement.pose.reshape(batch, -1)) & finite(measurement.pose_dot.reshape(batch, -1))
-                  & finite(R) & finite(result.U) & finite(result.Y) & torch.isfinite(result.cost))
+            finite = lambda x: np.isfinite(x.detach().numpy().reshape(batch, -1)).all(1)  # noqa: E731
+            ok = (finite(measurement.pose) & finite(measurement.pose_dot) & finite(R) & finite(result.U)
+                  & finite(result.Y) & finite(result.cost))
         except Exception as exc:  # any failure of the model or solver: hold the last feasible input
             error = f"{type(exc).__name__}: {exc}"
-        hold = u_prev.unsqueeze(1).repeat(1, p.hu, 1)
-        plan = hold if result is None else torch.where(ok[:, None, None], result.U.detach(), hold)
-        plan = p.project(plan, u_prev)  # belt and braces: inside the box and rate set whatever happened
-        forces = plan[:, 0]
+        # the rest in NumPy (the same operations as NMPCProblem.project and expand, a few µs each)
+        npy = _NumpySolver.of(p)
+        up = u_prev.numpy()
+        hold = np.repeat(up[:, None], p.hu, 1)
+        plan = hold if result is None else np.where(ok[:, None, None], result.U.detach().numpy(), hold)
+        plan = npy.project(plan, up)  # belt and braces: inside the box and rate set whatever happened
         try:
-            p.predictor.commit(p.expand(plan))
+            p.predictor.commit(torch.from_numpy(plan[:, npy.idx]))
         except Exception as exc:  # pragma: no cover - a predictor that cannot store its plan
             error = error or f"{type(exc).__name__}: {exc}"
+        plan = torch.from_numpy(plan)
+        forces = plan[:, 0]
         self._plan, self._last = plan, forces
         if self.disturbance_gain > 0:  # ŷ(t+1|t) of the plan applied, for the next step's error
-            nan = torch.full((batch, 6), math.nan, dtype=p.dtype)
-            self._predicted = nan if result is None else torch.where(ok[:, None], result.Y[:, 0].detach(), nan)
+            nan = np.full((batch, 6), math.nan, dtype=up.dtype)
+            self._predicted = torch.from_numpy(
+                nan if result is None else np.where(ok[:, None], result.Y[:, 0].detach().numpy(), nan))
         if result is not None:
             self.output_violations += result.output_violations
-        self.fallbacks += int((~ok).sum())
+        bad = int((~ok).sum())
+        self.fallbacks += bad
         info = StepInfo(
             solve_time=time.perf_counter() - start,
             iterations=0 if result is None else result.iterations,
-            converged=bool(ok.all()) and result is not None and bool(result.converged.all()),
-            fallback=not bool(ok.all()),
-            extra={"fallback_rows": int((~ok).sum()), "error": error,
+            converged=bad == 0 and result is not None and bool(result.converged.all()),
+            fallback=bad > 0,
+            extra={"fallback_rows": bad, "error": error,
                    "cost": None if result is None else result.cost.detach(),
                    "output_violations": 0 if result is None else result.output_violations},
         )
