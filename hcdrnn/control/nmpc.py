@@ -663,11 +663,15 @@ class _NumpySolver:
     def project(self, U: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """:meth:`NMPCProblem.project` of ``U (..., B, H_u, 6)``."""
         out, prev = np.empty(np.broadcast_shapes(U.shape, u_prev.shape[:-1] + (1, 6)), dtype=U.dtype), u_prev
+        hold = self.held.any() or bool(np.isnan(U).any())  # else the where below is the identity
         for j in range(U.shape[-2]):
-            lo, hi = np.maximum(self.u_min, prev - self.du_max), np.minimum(self.u_max, prev + self.du_max)
             u = U[..., j, :]
-            u = np.where(np.isnan(u) | self.held, prev, u)
-            prev = out[..., j, :] = np.minimum(np.maximum(u, lo), hi)
+            if hold:
+                u = np.where(np.isnan(u) | self.held, prev, u)
+            row = out[..., j, :]
+            np.maximum(u, np.maximum(self.u_min, prev - self.du_max), out=row)
+            np.minimum(row, np.minimum(self.u_max, prev + self.du_max), out=row)
+            prev = row
         return out
 
     def residuals(self, U: np.ndarray, Y: np.ndarray, R: np.ndarray, u_prev: np.ndarray):
@@ -772,19 +776,23 @@ class _NumpySolver:
         diag = np.arange(2 * n)
         for _ in range(rounds):
             work = state != 0
-            wf = work.astype(dt)
-            Cm = C * wf[..., None]  # working rows; the others 0
-            G = self.CCt * (wf[:, :, None] * wf[:, None, :])
-            G[:, diag, diag] += 1.0 - wf  # C_W C_Wᵀ, 1 off it
-            target = np.where(state < 0, lo, np.where(state > 0, hi, 0.0))
-            X = np.linalg.solve(G, np.concatenate([Cm, target[..., None]], -1))
-            GC = X[..., :n]
-            CmT = Cm.transpose(0, 2, 1)
-            P = self.eye - CmT @ GC  # projector onto the null space of C_W
-            dp = (CmT @ X[..., n:])[..., 0]  # C_W δ_p = the bounds
+            if work.any():
+                wf = work.astype(dt)
+                Cm = C * wf[..., None]  # working rows; the others 0
+                G = self.CCt * (wf[:, :, None] * wf[:, None, :])
+                G[:, diag, diag] += 1.0 - wf  # C_W C_Wᵀ, 1 off it
+                target = np.where(state < 0, lo, np.where(state > 0, hi, 0.0))
+                X = np.linalg.solve(G, np.concatenate([Cm, target[..., None]], -1))
+                GC = X[..., :n]
+                CmT = Cm.transpose(0, 2, 1)
+                P = self.eye - CmT @ GC  # projector onto the null space of C_W
+                dp = (CmT @ X[..., n:])[..., 0]  # C_W δ_p = the bounds
+                RP, b = R0 @ P, b0 + (R0 @ dp[..., None])[..., 0]
+            else:  # no working rows (in every batch row): G = I, X = 0, so P = I and δ_p = 0 exactly
+                GC, P, dp, RP, b = np.zeros((batch, 2 * n, n), dtype=dt), self.eye, np.zeros((batch, n), dtype=dt), R0, b0
             # y = argmin ‖R₀ P y + b₀ + R₀ δ_p‖² + λ‖y‖², by QR of the stacked system
-            Q1, R1 = np.linalg.qr(np.concatenate([R0 @ P, lm], 1))
-            rhs = -(Q1.transpose(0, 2, 1) @ np.concatenate([(b0 + (R0 @ dp[..., None])[..., 0])[..., None], zeros], 1))
+            Q1, R1 = np.linalg.qr(np.concatenate([RP, lm], 1))
+            rhs = -(Q1.transpose(0, 2, 1) @ np.concatenate([b[..., None], zeros], 1))
             y = np.linalg.solve(R1, rhs)[..., 0]
             p_ = dp + (P @ y[..., None])[..., 0] - delta  # towards the working set's minimiser
             q = p_ @ C.T
