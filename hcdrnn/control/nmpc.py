@@ -714,8 +714,8 @@ class _NumpySolver:
             return None
         if out is None:
             return None
-        U, Y, iterations, converged = out
-        cost = self.cost(U, Y, R, u)
+        U, Y, iterations, converged = out[:4]
+        cost = out[4] if len(out) > 4 else self.cost(U, Y, R, u)  # Gauss–Newton: J of the accepted plans
         outside = int(((Y > self.y_max) | (Y < self.y_min)).sum())
         t = torch.from_numpy
         return t(U), t(Y), t(cost), iterations, t(converged), outside
@@ -760,7 +760,7 @@ class _NumpySolver:
         state = np.where(use & (lo >= -rel * scale) & (slope > 0), -1, 0)
         state = np.where(use & (hi <= rel * scale) & (lo < -rel * scale) & (slope < 0), 1, state)
         grounded = np.ones((batch, 6), dtype=bool)
-        for j in range(n // 6):
+        for j in range(n // 6 if state.any() else 0):  # (nothing to keep independent when nothing works)
             rate, box = slice(6 * j, 6 * j + 6), slice(n + 6 * j, n + 6 * j + 6)
             grounded = grounded & (state[:, rate] != 0)
             state[:, box] = np.where(grounded, 0, state[:, box])
@@ -840,7 +840,7 @@ class _NumpySolver:
             delta = self.active_set_step(U, r, A, u_prev, rounds=4 * n)
             full = U + delta
             done = converged | ~ok
-            U_new, Y_new = U.copy(), Y.copy()
+            U_new, Y_new, J_new = U.copy(), Y.copy(), cost0.copy()
             step_converged, accepted = np.zeros(batch, dtype=bool), np.zeros(batch, dtype=bool)
             cands = [self.project(full, u_prev)]
             preds = [self.linearise(cands[0], jacobian=False)[0]]
@@ -857,6 +857,7 @@ class _NumpySolver:
                 cc = self.cost(cand, Yc, R, u_prev)
                 good = np.isfinite(cc) & (pred > 0) & (cost0 - cc >= 1e-4 * pred) & ~done & ~accepted
                 U_new, Y_new = np.where(good[:, None, None], cand, U_new), np.where(good[:, None, None], Yc, Y_new)
+                J_new = np.where(good, cc, J_new)
                 exact = (alpha == 1.0) & (np.abs(cand - full) <= 1e-12).reshape(batch, -1).all(1)
                 exact &= np.abs((cost0 - cc) - pred) <= p.tol * (1 + cost0)
                 small = np.abs(step).max(1) <= p.tol
@@ -869,7 +870,7 @@ class _NumpySolver:
             tiny = np.abs(cost0 - np.einsum("bi,bi->b", res, res)) <= p.tol * (1 + cost0)
             converged = converged | step_converged | (stalled & tiny)
             finished = converged | ~ok | stalled
-            U, Y = U_new, Y_new
+            U, Y, J = U_new, Y_new, J_new
             if finished.all():
                 break
-        return U, Y, it, converged
+        return U, Y, it, converged, J
