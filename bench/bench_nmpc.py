@@ -18,8 +18,9 @@ For a trained array (default ``checkpoints/hcdrnn_hp10``) the script
    solver within 1 % of the reference cost; the project ≥ 5× faster than IPOPT; 10 ms per step).
 
 The project's solvers run on the predictor's fast path (``hcdrnn.control.sensitivity``, the default);
-the row ``gauss_newton, autograd`` is the real-time iteration on the autograd Jacobian, the path before
-it, timed in the same run. Every ``--hu`` (default 5, the experiments', and 2) is benched on the same
+the row ``gauss_newton, autograd`` is the real-time iteration on the autograd Jacobian and the torch
+solver, the path before it, and ``gauss_newton, torch solver`` the fast path's Ŷ and ∂Ŷ/∂U with the
+torch solver (``NMPCProblem(fast_solver=False)``, the reference of the NumPy one), both timed in the same run. Every ``--hu`` (default 5, the experiments', and 2) is benched on the same
 recorded problems (the warm start cut to its first ``H_u`` rows), each against its own IPOPT NLP.
 
 Every cost in the table is ``NMPCProblem.cost`` evaluated in float64 (a float64 copy of the model), so
@@ -61,6 +62,8 @@ except ImportError:  # pragma: no cover - depends on the environment
 TARGET_GAP = 0.01  # best solver within 1 % of the reference cost
 TARGET_SPEEDUP = 5.0  # the project's solver ≥ 5× less time per step than IPOPT
 BUDGET_S = 0.010  # real-time budget per control step (t_s = 10 ms)
+PATHS = {True: {"fast": True, "fast_solver": True}, "torch": {"fast": True, "fast_solver": False},
+         False: {"fast": False, "fast_solver": False}}  # NMPCProblem fields of each benched path
 
 
 @dataclass
@@ -204,10 +207,11 @@ def bench_horizon(path, array, args, kind, dtype, snaps, loop, loop_time, templa
     # the solvers, in the run dtype; the float64 scorer; IPOPT on the same weights
     run_array = array if dtype == model_dtype else copy.deepcopy(array).to(dtype)
     pred = ArrayPredictor(run_array, dtype=None, hp=template.hp)  # the run dtype, as chosen by --dtype
-    # (solver, cap, fast): the fast path (default), and the autograd reference of the real-time iteration
+    # (solver, cap, path): the fast path with the NumPy solver (True, the default), and the references of the
+    # real-time iteration: the fast path with the torch solver ("torch") and autograd with it (False)
     configs = [("paper", k, True) for k in args.paper_iterations] + [("gauss_newton", k, True) for k in args.iterations]
-    configs += [("gauss_newton", 1, False)] if args.autograd_reference else []
-    problems = {(s, k, f): variant(template, pred, s, k, fast=f) for s, k, f in configs}
+    configs += [("gauss_newton", 1, "torch"), ("gauss_newton", 1, False)] if args.autograd_reference else []
+    problems = {(s, k, f): variant(template, pred, s, k, **PATHS[f]) for s, k, f in configs}
     array64 = copy.deepcopy(array).double()
     pred64 = ArrayPredictor(array64, hp=template.hp)
     scorer = variant(template, pred64)
@@ -233,10 +237,10 @@ def bench_horizon(path, array, args, kind, dtype, snaps, loop, loop_time, templa
     if dev64 > args.verify_tol:
         raise RuntimeError(f"the CasADi model differs from torch by {dev64:.3e} m > {args.verify_tol:g}")
 
-    series = {c: Series(c[0] if c[2] else f"{c[0]}, autograd", c[1]) for c in configs}
+    series = {c: Series(c[0] + {True: "", "torch": ", torch solver", False: ", autograd"}[c[2]], c[1]) for c in configs}
     # first-step latency: a fresh predictor and problem (as a controller builds them), its first solve timed
     for c in configs:
-        fresh = variant(template, ArrayPredictor(run_array, dtype=None, hp=template.hp), c[0], c[1], fast=c[2])
+        fresh = variant(template, ArrayPredictor(run_array, dtype=None, hp=template.hp), c[0], c[1], **PATHS[c[2]])
         s = picked[0]
         set_context(fresh.predictor, s)
         t0 = time.perf_counter()
@@ -448,7 +452,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hu", type=int, nargs="+", default=[5, 2],
                    help="control horizons H_u benched on the same recorded problems (H_p: the loop's)")
     p.add_argument("--no-autograd-reference", dest="autograd_reference", action="store_false",
-                   help="skip the gauss_newton (≤ 1 it.) row on the autograd Jacobian (the path before the fast one)")
+                   help="skip the gauss_newton (≤ 1 it.) rows with the torch solver, on the fast path and on autograd")
     p.add_argument("--dtype", choices=("model", "float32", "float64"), default="float64",
                    help="dtype the project's solvers run in (default: %(default)s, as ArrayPredictor; model: the checkpoint's)")
     p.add_argument("--repeats", type=int, default=1, help="times each step is solved (all are timed)")

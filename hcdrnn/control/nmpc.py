@@ -28,6 +28,12 @@ types) and ``fast=False`` use the reference, reverse-mode autograd through the p
 and one backward pass on ``U`` replicated once per output (:meth:`NMPCProblem.jacobian`). It relies
 on batch rows being independent and on predictors broadcasting extra leading axes.
 
+**NumPy solvers.** On the fast path (``fast`` and ``fast_solver``, the defaults) the whole solve runs in
+NumPy (:class:`_NumpySolver`): the same algorithms step for step, equal to the torch methods below
+(``fast_solver=False``, the reference) to rounding (``tests/test_fast_solver.py``: 1e−10, the same
+active limits); predictors without a fast path use the torch solvers. :class:`NMPCController` does
+its post-solve bookkeeping (finite checks, hold, projection) in NumPy for every predictor.
+
 **Solvers.**
 
 * ``"paper"`` (eq. 19, docs/paper.md §5): ``ΔU = η/(1 + ηρ₂) · (ρ₁ Jᵀ(R − Ŷ) − ρ_y Jᵀ w)`` in the scaled
