@@ -98,7 +98,7 @@ ARRAY_STATE = "initial"
 DISTURBANCE_GAIN = 0.3
 # (n_y, n_u) of the ARX-MPC's model and of the control arrays (configs/*_hp10.toml) [J]: on the tuning
 # paths at (10, 5), κ = 0.3, the ARX-MPC errs 1.33e-6 m at (3, 4), 1.42e-6 at (4, 4), 6.4e-6 at (2, 3);
-# with the 0.3 N pulse 2.63e-6, 5.37e-6 (effort 0.79 N), 6.82e-6 (docs/nmpc-formulation.md §7).
+# with the 0.3 N pulse 2.63e-6, 5.37e-6 (effort 0.79 N), 6.82e-6 (docs/nmpc-formulation.md §6).
 ARX_LAGS = (3, 4)
 STEP_REFERENCE_SMOOTHING = 0.9  # α of the reference trajectory in the step_smoothed ablation [J]
 PLANT_SUBSTEPS = 1  # RK4 steps per sample of the simulated plant [J]
