@@ -244,6 +244,24 @@ def test_array_predictor_in_initial_state_mode_predicts_from_the_initial_state_e
         ArrayPredictor(array, state="frozen")
 
 
+def test_initial_state_mode_is_primed_without_warming_and_follows_in_place_changes():
+    torch.manual_seed(0)
+    array = build_model("predictor_array").double()  # HCDRNN members: the initial state holds the buffer z0
+    pred = ArrayPredictor(array, state="initial")
+    g = torch.Generator().manual_seed(3)
+    poses = torch.tensor(HOME_POSE, dtype=D) + 0.01 * torch.randn(1, 6, 6, generator=g, dtype=D)
+    forces = 6 + torch.randn(1, 6, 6, generator=g, dtype=D)
+    pred.reset(1)
+    pred.prime(poses, forces)
+    for got, want in zip(tree_leaves(pred.state), tree_leaves(array.initial_state((1,)))):
+        assert torch.equal(got, want)
+    with torch.no_grad():
+        array.member.z0.mul_(0.5)  # in place, as load_state_dict would
+    pred.observe(meas(poses[:, -1], forces[:, -1]), forces[:, -1])
+    for got, want in zip(tree_leaves(pred.state), tree_leaves(array.initial_state((1,)))):
+        assert torch.equal(got, want)
+
+
 # ------------------------------------------------------------------ offset-free tracking
 UNBOUNDED = dict(u_min=-math.inf, u_max=math.inf, du_max=math.inf, y_min=(-math.inf,) * 6, y_max=(math.inf,) * 6)
 

@@ -664,7 +664,7 @@ class _NumpySolver:
         return self.problem.predictor.linearise(U[..., self.idx, :], self.seed if jacobian else None)
 
     def clip_previous(self, u_prev: np.ndarray) -> np.ndarray:
-        return np.minimum(np.maximum(np.nan_to_num(u_prev, nan=0.0), self.u_min), self.u_max)
+        return np.minimum(np.maximum(np.where(np.isnan(u_prev), 0.0, u_prev), self.u_min), self.u_max)
 
     def project(self, U: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """:meth:`NMPCProblem.project` of ``U (..., B, H_u, 6)``."""

@@ -37,7 +37,7 @@ from torch import Tensor
 from torch.utils._pytree import tree_flatten, tree_map, tree_unflatten
 
 from hcdrnn.control.base import Measurement
-from hcdrnn.control.sensitivity import AffineMap, ArrayLinearisation, cached, context_key, module_version, supported_member
+from hcdrnn.control.sensitivity import AffineMap, ArrayLinearisation, cached, context_key, supported_member
 from hcdrnn.errors import ConfigError
 from hcdrnn.plant.params import StewartParams
 from hcdrnn.plant.simulate import check_dt, rk4_step
@@ -201,6 +201,7 @@ class ArrayPredictor(_HistoryPredictor):
         dtype = own if dtype is None else dtype
         self.array = array if dtype == own else copy.deepcopy(array).to(dtype)
         super().__init__(hp, cfg.n_u, cfg.n_y, dtype)
+        self._tensors = (*self.array.parameters(), *self.array.buffers())  # module_version's order
         # the fast path, built here so that the first control step does not pay for it
         self._sensitivity = ArrayLinearisation(self.array, hp) if supported_member(self.array.member) else None
 
@@ -210,11 +211,16 @@ class ArrayPredictor(_HistoryPredictor):
         lin = self._sensitivity
         if lin is None:
             return None
-        if lin.version != module_version(self.array):  # the array was modified in place since: rebuild
+        if lin.version != self._array_version():  # the array was modified in place since: rebuild
             lin = self._sensitivity = ArrayLinearisation(self.array, self.hp)
         ctx = cached(self, (lin, *context_key(self.pose_hist, self.force_hist, self.state)),
                      lambda: lin.context(self.pose_hist, self.force_hist, self.state))
         return lin(ctx, forces, seed)
+
+    def _array_version(self) -> tuple[int, ...]:
+        """:func:`~hcdrnn.control.sensitivity.module_version` of the array (its in-place modification
+        counters), from the tensors listed once at construction."""
+        return tuple(t._version for t in self._tensors)
 
     def _levels(self, forces: Tensor) -> Tensor:
         """``(..., H_p, 6)`` forces padded to the array's own horizon (the last one held)."""
@@ -224,30 +230,42 @@ class ArrayPredictor(_HistoryPredictor):
         return torch.cat([forces, forces[..., -1:, :].expand(*forces.shape[:-2], extra, 6)], -2)
 
     def prime(self, poses: Tensor, forces: Tensor) -> None:
-        """As :meth:`_HistoryPredictor.prime`; the recurrent state is warmed along the pre-history: the
-        array is run at every time ``τ`` of it that has full lags (``τ ≥ −L + max(n_y, n_u) − 1``) up to
-        ``τ = −2``, each with the pre-history's forces ``u(τ) …`` as the plan (``u(−1)`` held beyond)."""
+        """As :meth:`_HistoryPredictor.prime`; with ``state="carry"`` the recurrent state is warmed along
+        the pre-history: the array is run at every time ``τ`` of it that has full lags
+        (``τ ≥ −L + max(n_y, n_u) − 1``) up to ``τ = −2``, each with the pre-history's forces ``u(τ) …``
+        as the plan (``u(−1)`` held beyond). With ``state="initial"`` only the histories are filled."""
         poses, forces = self._check_prehistory(poses, forces)
         length, hp = poses.shape[1], self.array.config.hp
-        ahead = torch.cat([forces, forces[:, -1:].expand(-1, hp, -1)], 1)
-        state = self.array.initial_state((self.batch,))
-        with torch.no_grad():
-            for i in range(max(self.n_y, self.n_u) - 1, length - 1):
-                _, state = self.array.step(poses[:, i + 1 - self.n_y : i + 1], forces[:, i + 1 - self.n_u : i],
-                                           ahead[:, i : i + hp], state)
+        state = self._initial_state(self.batch)
+        if self.state_mode == "carry":  # with state="initial" the warmed state would never be used
+            ahead = torch.cat([forces, forces[:, -1:].expand(-1, hp, -1)], 1)
+            with torch.no_grad():
+                for i in range(max(self.n_y, self.n_u) - 1, length - 1):
+                    _, state = self.array.step(poses[:, i + 1 - self.n_y : i + 1], forces[:, i + 1 - self.n_u : i],
+                                               ahead[:, i : i + hp], state)
+            state = _repair_state(state, self._initial_state(self.batch))
         super().prime(poses, forces)
-        self.state = _repair_state(state, self.array.initial_state((self.batch,)))
+        self.state = state
         self._last_eval = None
+
+    def _initial_state(self, batch: int) -> Any:
+        """``array.initial_state((batch,))``, built once per batch size and array version (states are
+        never written in place; a load_state_dict or training step on the array rebuilds it)."""
+        key = (batch, self._array_version())
+        if self._initial is None or self._initial[0] != key:
+            self._initial = (key, self.array.initial_state((batch,)))
+        return self._initial[1]
 
     def reset(self, batch: int = 1) -> None:
         super().reset(batch)
         self.state: Any = None
+        self._initial: tuple[tuple, Any] | None = None
         self._last_eval: tuple[Tensor, Any] | None = None  # (forces, state after) of the last plain predict
 
     def observe(self, measurement: Measurement, last_force: Tensor) -> None:
         if self.pose_hist is None or self.state_mode == "initial":
             self._push(measurement, last_force)
-            self.state = self.array.initial_state((self.pose_hist.shape[0],))
+            self.state = self._initial_state(self.pose_hist.shape[0])
             return
         plan = self._applied_plan(last_force)
         seen = self._last_eval
@@ -256,7 +274,7 @@ class ArrayPredictor(_HistoryPredictor):
         else:
             with torch.no_grad():
                 _, after = self.array.step(self.pose_hist, self.force_hist, self._levels(plan), self.state)
-        self.state = _repair_state(after, self.array.initial_state((self.pose_hist.shape[0],)))
+        self.state = _repair_state(after, lambda: self._initial_state(self.pose_hist.shape[0]))
         self._last_eval = None
         self._push(measurement, last_force)
 
@@ -272,7 +290,8 @@ class ArrayPredictor(_HistoryPredictor):
 
 
 def _repair_state(state: Any, initial: Any) -> Any:
-    """Rows (leading axis) of ``state`` with any non-finite leaf replaced by the same rows of ``initial``."""
+    """Rows (leading axis) of ``state`` with any non-finite leaf replaced by the same rows of ``initial``
+    (a state, or a function that builds it: called only when a row needs repair)."""
     leaves, spec = tree_flatten(state)
     if not leaves:
         return state
@@ -281,7 +300,7 @@ def _repair_state(state: Any, initial: Any) -> Any:
         bad |= ~torch.isfinite(leaf.reshape(leaf.shape[0], -1)).all(-1)
     if not bool(bad.any()):
         return state
-    init_leaves, _ = tree_flatten(initial)
+    init_leaves, _ = tree_flatten(initial() if callable(initial) else initial)
     fixed = [torch.where(bad.reshape(-1, *([1] * (s.ndim - 1))), i, s) for s, i in zip(leaves, init_leaves)]
     return tree_unflatten(fixed, spec)
 
