@@ -470,7 +470,9 @@ def main(argv: list[str] | None = None) -> int:
         fail("casadi is not installed: pip install .[bench]")
     if args.steps < 1 or args.repeats < 1 or min(args.iterations + args.paper_iterations, default=1) < 1:
         fail("--steps, --repeats and iteration caps must be >= 1")
-    torch.set_num_threads(args.threads)
+    from hcdrnn.parallel import limit_threads
+
+    limit_threads(args.threads)  # torch and NumPy's BLAS
 
     from hcdrnn.data import load_dataset
     from hcdrnn.errors import HcdrnnError

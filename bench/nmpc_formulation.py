@@ -30,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hcdrnn.control import Pulse  # noqa: E402
 from hcdrnn.experiments import prediction, tracking  # noqa: E402
+from hcdrnn.parallel import limit_threads  # noqa: E402
 from hcdrnn.plant.params import default_params  # noqa: E402
 from hcdrnn.plant.trajectories import HOME_POSE, Trajectory, paper_two_frequency, time_grid  # noqa: E402
 
@@ -114,7 +115,7 @@ def main(argv=None) -> int:
     p.add_argument("--arx-lags", nargs=2, type=int, default=tracking.ARX_LAGS, metavar=("N_Y", "N_U"))
     p.add_argument("--disturbance-profile", choices=("integrating", "constant"), default="integrating")
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
+    limit_threads(1)  # torch and NumPy's BLAS
     known = {e.name: e for e in (TUNING, TUNING_STEPS, TUNING_DISTURBANCE)} | tracking.EXPERIMENTS
     unknown = [e for e in args.experiments if e not in known]
     if unknown:

@@ -11,7 +11,7 @@ and return values must be picklable too. Backends:
     ``max_concurrent=1`` (or a single task): in this process, one task after the other. Otherwise a
     :class:`~concurrent.futures.ProcessPoolExecutor` of ``max_concurrent`` workers (default
     ``os.cpu_count()``) started with the ``"spawn"`` context (forking a process that has run torch is
-    unsafe); every worker sets ``torch.set_num_threads(1)``.
+    unsafe); every worker runs torch and NumPy's BLAS on one thread (:func:`limit_threads`).
 ``"ray"``
     Ray remote tasks (``pip install .[ray]``), at most ``max_concurrent`` in flight. Connects to
     ``ray_address`` when given (``"auto"`` or ``HOST:PORT`` of a cluster started with ``ray start
@@ -64,13 +64,22 @@ def _describe(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {msg}" if msg else type(exc).__name__
 
 
-def _set_single_thread() -> None:
-    try:
-        import torch
+def limit_threads(threads: int = 1) -> None:
+    """Run torch's intra-op pool and NumPy's BLAS on ``threads`` threads in this process.
 
-        torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover - torch is a dependency
-        pass
+    The NMPC's and the networks' operations are many and small: one thread is faster and keeps the
+    numbers independent of the machine. NumPy's OpenBLAS otherwise starts one thread per core, and
+    two such processes on two cores oversubscribe them (an MLP-NMPC step slowed 7x in a loaded run).
+    """
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(threads)
+    threadpool_limits(limits=threads, user_api="blas")
+
+
+def _set_single_thread() -> None:
+    limit_threads(1)
 
 
 def _call(fn: Callable[[Any], Any], payload: Any) -> tuple[bool, Any, str | None, float]:

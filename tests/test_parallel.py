@@ -115,3 +115,19 @@ def test_bad_arguments():
     with pytest.raises(ConfigError, match="max_concurrent"):
         run_tasks(square_sum, TASKS, max_concurrent=0)
     assert run_tasks(square_sum, {}, progress=False) == {}
+
+
+def thread_counts(payload: dict) -> tuple[int, list[int]]:
+    import numpy  # noqa: F401 - BLAS is loaded with NumPy
+    import torch
+    from threadpoolctl import threadpool_info
+
+    return torch.get_num_threads(), [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+
+def test_pool_workers_run_torch_and_blas_on_one_thread():
+    out = run_tasks(thread_counts, {"a": {}, "b": {}}, backend="local", max_concurrent=2)
+    for outcome in out.values():
+        assert outcome.ok, outcome.error
+        torch_threads, blas = outcome.value
+        assert torch_threads == 1 and blas and all(n == 1 for n in blas)
