@@ -1,7 +1,7 @@
 """Evaluate the shipped checkpoints: the paper's prediction tables and closed-loop experiments.
 
     python evaluate.py [--checkpoints checkpoints/] [--data data/stewart.h5] [--out results/]
-                       [--only NAME ...] [--controllers NAME ...] [--max-concurrent N]
+                       [--only NAME ...] [--controllers ID ...] [--max-concurrent N]
     python evaluate.py --monte-carlo configs/monte_carlo/default.toml [--backend local|ray]
                        [--ray-address ADDR] [--max-concurrent N]
 
@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 
+from hcdrnn.control.registry import list_controllers
 from hcdrnn.errors import ArgumentParser, ConfigError, HcdrnnError
 from hcdrnn.errors import report as report_error
 from hcdrnn.experiments.run import PREDICTION_STAGES, EvalOptions, run_evaluation
@@ -30,7 +31,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", nargs="+", default=(), metavar="NAME",
                    help=f"run these stages (default: all but the ablations); prediction: {', '.join(PREDICTION_STAGES)}; "
                         f"closed-loop experiments: {', '.join(EXPERIMENTS)}; NMPC ablations: {', '.join(ABLATIONS)}")
-    p.add_argument("--controllers", nargs="+", default=(), metavar="NAME", help="run only these controllers")
+    p.add_argument("--controllers", nargs="+", default=(), metavar="ID",
+                   help=f"run only these controllers (default: all whose checkpoints exist): {', '.join(list_controllers())}")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     mc = p.add_argument_group("where tasks run (the closed-loop stages, one task per controller; or a Monte-Carlo study)")
     mc.add_argument("--monte-carlo", type=Path, default=None, metavar="FILE.toml",

@@ -134,7 +134,7 @@ def record_closed_loop(array, plant, experiment: str, loop_iterations: int | Non
     from hcdrnn.experiments.tracking import EXPERIMENTS, controller_factories, run_experiment
 
     model = array if dtype == next(array.parameters()).dtype else copy.deepcopy(array).to(dtype)
-    make = controller_factories(plant, {"hcdrnn": model}, None)["HCDRNN-NMPC"]
+    make = controller_factories(plant, {"hcdrnn_hp10": model}, None)["hcdrnn_nmpc"]
     snaps: list[Snapshot] = []
     used: list[Any] = []
 

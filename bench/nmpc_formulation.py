@@ -11,7 +11,7 @@ two-frequency family of eq. 28 at ω₁ = 2.5, ω₂ = 1.5 rad/s, 2.5 s; and ``t
 steps from home at rest; ``tuning_disturbance``, the first with 0.3 N on leg 4 over 0.8–1.3 s), so
 that nothing is tuned on the experiments that the tables report::
 
-    python bench/nmpc_formulation.py --controllers "Linear MPC (ARX)" --hp 10 --hu 2 5 10
+    python bench/nmpc_formulation.py --controllers arx_mpc --hp 10 --hu 2 5 10
     python bench/nmpc_formulation.py --experiments sinusoid --prehistory 0 --preview 0   # the old setting
 """
 
@@ -29,7 +29,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hcdrnn.control import Pulse  # noqa: E402
-from hcdrnn.experiments import prediction, tracking  # noqa: E402
+from hcdrnn.control.registry import (  # noqa: E402
+    check_controllers,
+    get_controller,
+    list_controllers,
+    load_control_models,
+)
+from hcdrnn.experiments import tracking  # noqa: E402
 from hcdrnn.plant.params import default_params  # noqa: E402
 from hcdrnn.plant.trajectories import HOME_POSE, Trajectory, paper_two_frequency, time_grid  # noqa: E402
 
@@ -48,10 +54,6 @@ def tuning_steps(dt: float = 0.01, *, t0: float = 0.0, duration: float = 2.0) ->
 
 TUNING_STEPS = tracking.Experiment("tuning_steps", "steps from home at rest (tuning only)", tuning_steps,
                                    start_on_path=False)
-ARRAYS = {"HCDRNN-NMPC": "hcdrnn", "HCDRNN-NMPC (paper solver)": "hcdrnn", "DRNN-NMPC": "drnn", "MLP-NMPC": "mlp",
-          "GRU-NMPC": "gru"}
-
-
 def force_stats(forces: np.ndarray) -> dict[str, float]:
     """Effort (mean Σ|ΔF| per sample), largest |ΔF| and the share of ΔF that reverse the previous step's sign."""
     d = np.diff(forces, axis=0)  # (N−1, 6)
@@ -69,27 +71,21 @@ def study(controllers, experiments, grid, prehistory, preview, checkpoints="chec
     from hcdrnn.data.dataset import load_dataset
 
     plant = default_params()
-    needed = sorted({ARRAYS[c] for c in controllers if c in ARRAYS})
-    zoo, missing = prediction.load_zoo(checkpoints, [f"{n}_hp10" for n in needed])
-    if missing:
-        raise SystemExit(f"missing checkpoints {missing}")
-    models = {k.removesuffix("_hp10"): t.model for k, t in zoo.items()}
+    specs = [get_controller(c) for c in check_controllers(controllers)]
+    models = load_control_models(checkpoints, [c for s in specs for c in s.checkpoints])
     dataset = load_dataset(Path(data))
     rows = []
     for hp, hu in grid:
         horizons = {} if hp is None else {c: (hp, hu) for c in controllers}
         options = tracking.NMPCSetup(horizons=horizons, prehistory=prehistory, **setup)
         makes = tracking.controller_factories(plant, models, dataset, setup=options)
-        unknown = sorted(set(controllers) - set(makes))
-        if unknown:
-            raise SystemExit(f"unknown controller(s) {unknown}; available: {list(makes)}")
         results = tracking.run_experiments(experiments, {c: makes[c] for c in controllers}, plant, preview=preview)
         for c, runs in results.items():
             for e, r in zip(experiments, runs):
                 m = tracking.metrics(r)
                 problem = getattr(makes[c](r.forces[0, :1], e), "problem", None)  # the horizons it ran with
-                rows.append({"controller": c, "H_p": getattr(problem, "hp", "–"), "H_u": getattr(problem, "hu", "–"),
-                             "experiment": e.name,
+                rows.append({"controller": get_controller(c).label, "H_p": getattr(problem, "hp", "–"),
+                             "H_u": getattr(problem, "hu", "–"), "experiment": e.name,
                              "IAE": m["IAE xyz"] if not r.failure else math.nan,
                              "IAE start": m[f"IAE xyz t < {tracking.START_TRANSIENT} s"],
                              "IAE steady": m[f"IAE xyz t >= {tracking.START_TRANSIENT} s"],
@@ -101,7 +97,8 @@ def study(controllers, experiments, grid, prehistory, preview, checkpoints="chec
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--controllers", nargs="+", default=["Oracle NMPC (true plant)", "Linear MPC (ARX)", "HCDRNN-NMPC"])
+    p.add_argument("--controllers", nargs="+", default=["oracle_nmpc", "arx_mpc", "hcdrnn_nmpc"],
+                   help=f"controller identifiers: {', '.join(list_controllers())}")
     p.add_argument("--experiments", nargs="+", default=["tuning"],
                    help=f"tuning, tuning_steps, tuning_disturbance or any of {list(tracking.EXPERIMENTS)}")
     p.add_argument("--hp", nargs="+", type=int, default=None, help="H_p grid (default: each NMPC's own horizons)")

@@ -28,6 +28,7 @@ import torch
 
 import evaluate
 import train
+from hcdrnn.control.registry import check_controllers
 from hcdrnn.data import GeneratorConfig, generate_dataset, load_dataset, save_dataset
 from hcdrnn.data import __main__ as data_cli
 from hcdrnn.errors import (
@@ -430,6 +431,10 @@ CASES: dict[str, Case] = {
         lambda d: load_dataset(d / "tiny.h5").trajectories["paper_sinusoid"], DatasetError),
     "evaluate_unknown_stage": Case("evaluate", E("--checkpoints", "{d}/zoo_ok", "--only", "bogus"),
                                    ["unknown --only name(s) ['bogus']; choose from ['table1'"]),
+    "evaluate_unknown_controller": Case(
+        "evaluate", E("--checkpoints", "{d}/zoo_ok", "--only", "sinusoid", "--controllers", "pid", "pdi"),
+        ["--controllers: unknown controller(s) ['pdi']; valid: ['hcdrnn_nmpc', 'drnn_nmpc'"],
+        lambda d: check_controllers(["pid", "pdi"], "--controllers: "), ConfigError),
     # ------------------------------------------------------------ bench scripts
     "bench_plant_threads_zero": Case("bench_plant", ["--threads", "0"], ["argument --threads: must be a positive int, got '0'"]),
     "bench_plant_dt_zero": Case("bench_plant", ["--dt", "0"], ["argument --dt: must be a positive float, got '0'"]),

@@ -6,6 +6,7 @@ import torch
 
 import evaluate
 import train
+from hcdrnn.control import get_controller
 from hcdrnn.data import GeneratorConfig, generate_dataset, save_dataset
 from hcdrnn.experiments.output import markdown_table
 
@@ -52,11 +53,10 @@ def test_prediction_tables_and_figure_from_checkpoints(workspace):
 def test_closed_loop_stage_writes_tables_and_figures(workspace):
     out = workspace / "results_cl"
     args = ["--checkpoints", str(workspace / "ckpt"), "--data", str(workspace / "data.h5"), "--out", str(out),
-            "--only", "sinusoid", "disturbance", "--controllers", "PID", "Computed torque (model-based)",
-            "--no-progress"]
+            "--only", "sinusoid", "disturbance", "--controllers", "pid", "computed_torque", "--no-progress"]
     assert evaluate.main(args) == 0
     table6 = pd.read_csv(out / "table6.csv", index_col="controller")
-    assert set(table6.index) == {"PID", "Computed torque (model-based)"}
+    assert set(table6.index) == {get_controller("pid").label, get_controller("computed_torque").label}
     assert (table6[["sinusoid", "disturbance"]] < 5e-3).all().all()
     metrics = pd.read_csv(out / "closed_loop_metrics.csv")
     assert (metrics["force violations"] == 0).all()
@@ -65,8 +65,11 @@ def test_closed_loop_stage_writes_tables_and_figures(workspace):
         assert (out / fig).stat().st_size > 10_000
 
 
-@pytest.mark.parametrize("extra, message", [(["--only", "bogus"], "unknown --only"),
-                                            (["--controllers", "bogus", "--only", "sinusoid"], "unknown controller")])
+@pytest.mark.parametrize("extra, message", [
+    (["--only", "bogus"], "unknown --only"),
+    (["--controllers", "pdi", "--only", "sinusoid"], "unknown controller(s) ['pdi']; valid: ['hcdrnn_nmpc'"),
+    (["--controllers", "mlp_nmpc", "--only", "sinusoid"], "mlp_hp10"),  # a registered id whose checkpoint is absent
+])
 def test_bad_names_exit_2(workspace, capsys, extra, message):
     args = ["--checkpoints", str(workspace / "ckpt"), "--data", str(workspace / "data.h5"),
             "--out", str(workspace / "bad"), "--no-progress", *extra]

@@ -58,7 +58,7 @@ def test_prehistory_is_the_paths_past_and_ends_at_the_initial_force():
     np.testing.assert_allclose(poses[0, :, 0].numpy(), 0.2 * np.sin(3 * t), atol=1e-12)  # x = 0.2 sin 3t (shifted)
     torch.testing.assert_close(poses[1], torch.tensor([HOME_POSE], dtype=D).expand(5, 6))  # at rest before the step
     for b, e in enumerate(exps):  # u(−1) is the force the NMPCs assume at the first step
-        _, _, u0 = tracking._start(e, e.path(0.01), PLANT)
+        _, _, u0 = tracking.initial_conditions(e, e.path(0.01), PLANT)
         torch.testing.assert_close(forces[b, -1], u0[0])
     rest = inverse_dynamics(poses[1, :1], torch.zeros(1, 6, dtype=D), torch.zeros(1, 6, dtype=D), PLANT)
     torch.testing.assert_close(forces[1], rest.expand(5, 6))
@@ -350,7 +350,7 @@ def test_arx_mpc_uses_the_configured_window_fitted_on_the_training_split(lags):
 
     ds = generate_dataset(None, GeneratorConfig(trajectories=3, duration=0.6, paper_paths=False), progress=False)
     setup = tracking.NMPCSetup(arx_lags=lags, prehistory=0)
-    make = tracking.controller_factories(PLANT, {}, ds, setup=setup)["Linear MPC (ARX)"]
+    make = tracking.controller_factories(PLANT, {}, ds, setup=setup)["arx_mpc"]
     u0 = inverse_dynamics(*(torch.tensor([v], dtype=D) for v in (HOME_POSE, [0.0] * 6, [0.0] * 6)), PLANT)
     model = make(u0).problem.predictor
     assert (model.n_y, model.n_u) == lags

@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from hcdrnn.control import get_controller
 from hcdrnn.control.baselines import PIDController
 from hcdrnn.control.harness import (
     ClosedLoopConfig,
@@ -136,7 +137,7 @@ def test_pulse_batch_matches_the_global_pulses():
 
 # ------------------------------------------------------------------------------ study file
 def study_dict(**study):
-    return {"study": {"scenarios": 3, "duration": 0.1, "controllers": ["PID"], **study}}
+    return {"study": {"scenarios": 3, "duration": 0.1, "controllers": ["pid"], **study}}
 
 
 @pytest.mark.parametrize("data,key", [
@@ -152,7 +153,7 @@ def study_dict(**study):
     ({"ranges": {"inertia_scale": {"low": 0.9, "high": 1.1, "distribution": "cauchy"}}}, "ranges.inertia_scale"),
     ({"ranges": {"inertia_scale": {"low": 0.9, "hi": 1.1}}}, "ranges.inertia_scale"),
     ({"ranges": {"noise_rate": [0.0, 1e-3, 2e-3]}}, "ranges.noise_rate"),
-    (study_dict(controllers=["PID", "Magic MPC"]), "study.controllers"),
+    (study_dict(controllers=["pid", "Magic MPC"]), "study.controllers"),
     (study_dict(controllers=[]), "study.controllers"),
     (study_dict(scenarios=0), "study.scenarios"),
     (study_dict(scenarios=2.5), "study.scenarios"),
@@ -216,7 +217,7 @@ def test_report_section_is_inserted_or_replaced(tmp_path):
 
 # ------------------------------------------------------------------------------ the study end to end
 TINY = {"study": {"scenarios": 3, "seed": 5, "duration": 0.08, "chunk": 2,
-                  "controllers": ["PID", "Computed torque (model-based)"]},
+                  "controllers": ["pid", "computed_torque"]},
         "ranges": {"disturbance_start": [0.0, 0.04], "disturbance_amplitude": [1.0, 2.0]}}
 
 
@@ -224,8 +225,9 @@ def test_tiny_study_local_and_ray_give_identical_tables(tmp_path):
     study = mc.parse_study(TINY, "tiny.toml")
     local = mc.run_study(study, backend="local", max_concurrent=1, progress=False)
     assert len(local.task_seconds) == 4 and not local.errors
-    assert list(local.runs["controller"]) == ["PID"] * 3 + ["Computed torque (model-based)"] * 3
-    assert list(local.table.index) == list(study.controllers)
+    labels = [get_controller(c).label for c in study.controllers]  # the outputs show the labels
+    assert list(local.runs["controller"]) == [labels[0]] * 3 + [labels[1]] * 3
+    assert list(local.table.index) == labels
     assert (local.table["force violations"] == 0).all() and (local.table["failures"] == 0).all()
     assert all(math.isfinite(v) and v > 0 for v in local.runs["IAE xyz"])
     mc.write_outputs(local, tmp_path / "local")

@@ -1,4 +1,7 @@
-"""Controllers and the closed-loop harness: the NMPC and the baselines share one step interface."""
+"""Controllers and the closed-loop harness: the NMPC and the baselines share one step interface.
+
+Every controller of the comparison is registered by identifier (:mod:`hcdrnn.control.registry`).
+"""
 
 from hcdrnn.control.base import Controller, Measurement, ReferenceWindow, StepInfo
 from hcdrnn.control.baselines import ComputedTorqueController, PIDController, SlidingModeController, pid_gains
@@ -22,6 +25,14 @@ from hcdrnn.control.predictors import (
     Predictor,
     fit_arx,
 )
+from hcdrnn.control.registry import (
+    ControllerSpec,
+    ControlResources,
+    NMPCSetup,
+    get_controller,
+    initial_force,
+    list_controllers,
+)
 
 __all__ = [
     "PAPER_DISTURBANCE",
@@ -29,14 +40,17 @@ __all__ = [
     "ClosedLoopConfig",
     "ClosedLoopResult",
     "ComputedTorqueController",
+    "ControlResources",
     "ControllerBank",
     "Controller",
+    "ControllerSpec",
     "HistoryModelPredictor",
     "LinearPredictor",
     "Measurement",
     "NMPCController",
     "NMPCProblem",
     "NMPCResult",
+    "NMPCSetup",
     "PIDController",
     "PlantPredictor",
     "Predictor",
@@ -48,7 +62,10 @@ __all__ = [
     "TSFuzzyModel",
     "fit_arx",
     "fit_ts_fuzzy",
+    "get_controller",
     "iae",
+    "initial_force",
+    "list_controllers",
     "pid_gains",
     "run_closed_loop",
 ]

@@ -1,4 +1,4 @@
-"""Monte-Carlo closed-loop study: every controller over N randomised scenarios (issue 6 §2).
+"""Monte-Carlo closed-loop study: every controller over N randomised scenarios.
 
     python evaluate.py --monte-carlo configs/monte_carlo/default.toml [--backend local|ray] ...
 
@@ -19,7 +19,7 @@ so the study runs in this process, on a local process pool or on Ray, with the s
     seed = 0
     path = "sinusoid"               # sinusoid (27), two_frequency (28) or step (29)
     duration = 1.0                  # s from t = 0 (a piece of the path; default: all of it)
-    controllers = ["PID", ...]      # names of hcdrnn.experiments.tracking.controller_factories
+    controllers = ["pid", ...]      # identifiers of hcdrnn.control.registry (list_controllers())
     chunk = 0                       # scenarios per task (0: all N in one task per controller)
 
     [ranges]                        # each: a number (fixed), [low, high] (uniform) or
@@ -44,7 +44,7 @@ whether and when the plant left the workspace. Per controller (Table 7): the med
 percentile and worst IAE over the scenarios as empirical quantiles (inverted CDF, no interpolation)
 with a failed scenario counted as worse than any other (a statistic that falls on one reads
 "failed"), the failure count and the force-bound violations. Timings are in REPORT.md only, so that
-the tables of two backends compare equal.
+the tables of two backends compare equal. The outputs name each controller by its registered label.
 """
 
 from __future__ import annotations
@@ -64,6 +64,7 @@ import pandas as pd
 import tomllib
 import torch
 
+from hcdrnn.control.registry import check_controllers, get_controller
 from hcdrnn.errors import ConfigError, HcdrnnError
 
 __all__ = [
@@ -72,7 +73,6 @@ __all__ = [
     "Scenario",
     "Study",
     "draw_scenarios",
-    "known_controllers",
     "load_study",
     "run_chunk",
     "run_study",
@@ -82,11 +82,6 @@ __all__ = [
 
 PATHS = ("sinusoid", "two_frequency", "step")
 DT = 0.01  # the control models were trained at t_s = 0.01 s
-CONTROL_SUFFIX = "_hp10"  # as hcdrnn.experiments.run: the arrays trained for H_p = 10
-# controller name -> zoo model it needs (checkpoints/<model>_hp10/best.pt)
-ARRAY_MODELS = {"HCDRNN-NMPC": "hcdrnn", "HCDRNN-NMPC (paper solver)": "hcdrnn", "DRNN-NMPC": "drnn",
-                "MLP-NMPC": "mlp", "GRU-NMPC": "gru", "HCDRNN-NMPC (literal model)": "hcdrnn_paper"}
-NEEDS_DATASET = ("Linear MPC (ARX)", "Fuzzy NMPC (TS)")
 MARKERS = ("<!-- monte-carlo -->", "<!-- /monte-carlo -->")
 
 
@@ -127,8 +122,7 @@ _RANGE_SPECS: dict[str, tuple[Range, float, bool, bool]] = {
     "disturbance_leg": (Range(1, 6), 1, False, True),
 }
 DEFAULT_RANGES = {k: v[0] for k, v in _RANGE_SPECS.items()}
-DEFAULT_CONTROLLERS = ("HCDRNN-NMPC", "DRNN-NMPC", "Linear MPC (ARX)", "PID", "Sliding mode",
-                       "Computed torque (model-based)")
+DEFAULT_CONTROLLERS = ("hcdrnn_nmpc", "drnn_nmpc", "arx_mpc", "pid", "sliding_mode", "computed_torque")
 _STUDY_KEYS = ("scenarios", "seed", "path", "duration", "controllers", "chunk", "title")
 
 
@@ -140,7 +134,7 @@ class Study:
     seed: int = 0
     path: str = "sinusoid"
     duration: float | None = None  # s; None: the whole path
-    controllers: tuple[str, ...] = DEFAULT_CONTROLLERS
+    controllers: tuple[str, ...] = DEFAULT_CONTROLLERS  # identifiers (hcdrnn.control.registry)
     chunk: int = 0  # scenarios per task; 0: all
     title: str = ""
     ranges: dict[str, Range] = field(default_factory=lambda: dict(DEFAULT_RANGES))
@@ -150,23 +144,6 @@ class Study:
         """``[(first, stop), …]`` scenario index ranges, one per task."""
         size = self.chunk or self.scenarios
         return [(i, min(i + size, self.scenarios)) for i in range(0, self.scenarios, size)]
-
-
-def known_controllers() -> list[str]:
-    """Every controller name :func:`hcdrnn.experiments.tracking.controller_factories` can build."""
-    from hcdrnn.experiments import tracking
-    from hcdrnn.plant.params import default_params
-
-    class _NoData:  # the factories touch the dataset lazily, on first use only
-        def split(self, _):  # pragma: no cover - never called here
-            raise RuntimeError("placeholder dataset")
-
-    try:
-        placeholders = {m: None for m in set(ARRAY_MODELS.values())}
-        return list(tracking.controller_factories(default_params(), placeholders, _NoData()))
-    except Exception:  # pragma: no cover - if the factories ever become eager
-        return [*ARRAY_MODELS, *NEEDS_DATASET, "Oracle NMPC (true plant)", "PID", "Sliding mode",
-                "Computed torque (model-based)"]
 
 
 def _number(where: str, v: Any, *, integer: bool = False) -> float:
@@ -251,11 +228,8 @@ def parse_study(data: Mapping[str, Any], source: str = "<study>") -> Study:
         names = st["controllers"]
         if isinstance(names, str) or not isinstance(names, Sequence) or not names \
                 or not all(isinstance(c, str) for c in names):
-            raise ConfigError(f"{source}: study.controllers must be a non-empty list of names")
-        known = known_controllers()
-        bad = [c for c in names if c not in known]
-        if bad:
-            raise ConfigError(f"{source}: study.controllers: unknown controller(s) {bad}; available: {known}")
+            raise ConfigError(f"{source}: study.controllers must be a non-empty list of identifiers")
+        check_controllers(names, f"{source}: study.controllers: ")
         if len(set(names)) != len(names):
             raise ConfigError(f"{source}: study.controllers lists a controller twice")
         kw["controllers"] = tuple(names)
@@ -334,21 +308,18 @@ def reference_path(study_path: str, duration: float | None):
 
 # ------------------------------------------------------------------------------------ one task
 @functools.lru_cache(maxsize=4)
-def _factories(controller: str, checkpoints: str, data: str):
-    """The controller factories for ``controller`` (loading only the model it needs; cached per process)."""
+def _factory(controller: str, checkpoints: str, data: str):
+    """The factory of ``controller`` (:func:`~hcdrnn.experiments.tracking.controller_factory`), loading
+    only the checkpoints and dataset it needs; cached per process."""
+    from hcdrnn.control.registry import ControlResources, load_control_models
     from hcdrnn.data.dataset import load_dataset
-    from hcdrnn.experiments import prediction, tracking
+    from hcdrnn.experiments import tracking
     from hcdrnn.plant.params import default_params
 
-    models = {}
-    if controller in ARRAY_MODELS:
-        name = ARRAY_MODELS[controller] + CONTROL_SUFFIX
-        zoo, missing = prediction.load_zoo(checkpoints, [name])
-        if missing:
-            raise ConfigError(f"controller {controller!r} needs the checkpoint {Path(checkpoints) / name / 'best.pt'}")
-        models[ARRAY_MODELS[controller]] = zoo[name].model
-    dataset = load_dataset(data) if controller in NEEDS_DATASET else None
-    return tracking.controller_factories(default_params(), models, dataset, DT)
+    spec = get_controller(controller)
+    models = load_control_models(checkpoints, spec.checkpoints)
+    dataset = load_dataset(data) if spec.needs_dataset else None
+    return tracking.controller_factory(spec, ControlResources(default_params(), DT, models, dataset))
 
 
 def run_chunk(payload: dict[str, Any]) -> dict[str, Any]:
@@ -358,8 +329,7 @@ def run_chunk(payload: dict[str, Any]) -> dict[str, Any]:
     metric dicts], "seconds": wall time, "steps": control steps run}``.
     """
     from hcdrnn.control.harness import ClosedLoopConfig, Pulse, run_closed_loop
-    from hcdrnn.experiments.tracking import EXPERIMENTS, PLANT_SUBSTEPS, initial_state
-    from hcdrnn.plant.dynamics import inverse_dynamics
+    from hcdrnn.experiments.tracking import EXPERIMENTS, PLANT_SUBSTEPS, initial_conditions
     from hcdrnn.plant.params import PlantBatch, default_params
 
     start = time.perf_counter()
@@ -370,9 +340,8 @@ def run_chunk(payload: dict[str, Any]) -> dict[str, Any]:
     plant = default_params()
     ref = reference_path(payload["path"], payload["duration"])
     exp = EXPERIMENTS[payload["path"]]
-    q0, qd0 = initial_state(exp, ref)
-    u0 = inverse_dynamics(q0, qd0, ref.pose_ddot[:1] if exp.start_on_path else torch.zeros_like(q0), plant)
-    make = _factories(controller, payload["checkpoints"], payload["data"])[controller]
+    q0, qd0, u0 = initial_conditions(exp, ref, plant)
+    make = _factory(controller, payload["checkpoints"], payload["data"])
     batch = len(scenarios)
     inertia = torch.tensor(plant.platform_inertia, dtype=torch.float64)
     plants = PlantBatch(plant, [plant.platform_mass * s.mass_scale for s in scenarios],
@@ -401,7 +370,7 @@ def run_chunk(payload: dict[str, Any]) -> dict[str, Any]:
         reason = result.row_failures[b]
         steps = int(valid[b].sum())
         rows.append({
-            "controller": controller, "scenario": s.index,
+            "controller": get_controller(controller).label, "scenario": s.index,
             "IAE x": float(per_axis[b, 0]), "IAE y": float(per_axis[b, 1]), "IAE z": float(per_axis[b, 2]),
             "IAE xyz": float(per_axis[b].mean()), "max |e| xyz": float(emax[b].max()),
             "force violations": int(result.row_violations[b]),
@@ -428,11 +397,11 @@ class StudyResult:
 def check_available(study: Study, checkpoints: str | os.PathLike, data: str | os.PathLike) -> None:
     """Raise :class:`ConfigError` before any task starts if a controller's checkpoint or the dataset is missing."""
     for c in study.controllers:
-        if c in ARRAY_MODELS:
-            path = Path(checkpoints) / (ARRAY_MODELS[c] + CONTROL_SUFFIX) / "best.pt"
+        for name in get_controller(c).checkpoints:
+            path = Path(checkpoints) / name / "best.pt"
             if not path.exists():
                 raise ConfigError(f"controller {c!r} needs the checkpoint {path}")
-        if c in NEEDS_DATASET and not Path(data).exists():
+        if get_controller(c).needs_dataset and not Path(data).exists():
             raise ConfigError(f"controller {c!r} needs the dataset {data} (its model is fitted on it)")
 
 
@@ -447,8 +416,9 @@ def run_study(study: Study, *, checkpoints: str | os.PathLike = "checkpoints", d
     scenarios = draw_scenarios(study)
     tasks = {}
     for c in study.controllers:
+        label = get_controller(c).label
         for first, stop in study.chunks():
-            key = c if len(study.chunks()) == 1 else f"{c} [{first}:{stop}]"
+            key = label if len(study.chunks()) == 1 else f"{label} [{first}:{stop}]"
             tasks[key] = {"controller": c, "path": study.path, "duration": study.duration,
                           "checkpoints": os.fspath(checkpoints), "data": os.fspath(data),
                           "scenarios": [asdict(s) for s in scenarios[first:stop]]}
@@ -463,12 +433,13 @@ def run_study(study: Study, *, checkpoints: str | os.PathLike = "checkpoints", d
             errors[key] = oc.error or "failed"
     if not rows:
         raise HcdrnnError(f"every Monte-Carlo task failed: {errors}")
-    order = {c: i for i, c in enumerate(study.controllers)}
+    labels = [get_controller(c).label for c in study.controllers]
+    order = {c: i for i, c in enumerate(labels)}
     runs = pd.DataFrame(rows)
     runs = runs.sort_values(["controller", "scenario"], key=lambda s: s.map(order) if s.name == "controller" else s)
     runs = runs.reset_index(drop=True)
     draws = pd.DataFrame([asdict(s) for s in scenarios]).rename(columns={"index": "scenario"})
-    return StudyResult(study, draws, runs, summary_table(runs, study.controllers), time.perf_counter() - start,
+    return StudyResult(study, draws, runs, summary_table(runs, labels), time.perf_counter() - start,
                        seconds, backend, errors)
 
 
@@ -579,7 +550,7 @@ def write_outputs(res: StudyResult, out: str | os.PathLike) -> Path:
                      f"Table 7: Monte-Carlo IAE over {st.scenarios} scenarios ({st.path} path)", notes)
     atomic_write(out / "monte_carlo_runs.csv", lambda tmp: res.runs.to_csv(tmp, index=False))
     atomic_write(out / "monte_carlo_scenarios.csv", lambda tmp: res.scenarios.to_csv(tmp, index=False))
-    names = [c for c in st.controllers if c in set(res.runs["controller"])]
+    names = [c for c in (get_controller(i).label for i in st.controllers) if c in set(res.runs["controller"])]
     save_figure(box_plot(res.runs, names, f"Monte-Carlo IAE, {st.scenarios} scenarios, {st.path} path"),
                 out / "fig14_monte_carlo.png")
     return insert_section(out / "REPORT.md", report_section(res, md))

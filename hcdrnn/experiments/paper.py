@@ -22,10 +22,10 @@ SINUSOID_ERROR_RANGE = (-5.625e-3, 0.015e-3)  # path (27), all three axes, from 
 STEP_ERROR_RANGE = (-5.1, 5.5)  # path (29), "[-5.1-5.5]" in the text, units unclear (cm?)
 DISTURBANCE_ERROR_RANGE = (-6e-4, -3e-3)  # Fig. 13(a), as printed
 
-TABLE6 = {  # IAE (eq. 25), experiment unspecified in the paper
-    "PID": 3.2e-4,
-    "Sliding mode": 2.8e-5,
-    "Fuzzy NMPC": 4.6e-6,
-    "DRNN-NMPC": 1.9e-3,
-    "HCDRNN-NMPC": 2.9e-8,
+TABLE6 = {  # IAE (eq. 25), experiment unspecified in the paper; keyed by controller id (hcdrnn.control.registry)
+    "pid": 3.2e-4,
+    "sliding_mode": 2.8e-5,
+    "fuzzy_nmpc": 4.6e-6,
+    "drnn_nmpc": 1.9e-3,
+    "hcdrnn_nmpc": 2.9e-8,
 }

@@ -10,6 +10,13 @@ import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
+from hcdrnn.control.registry import (
+    CONTROL_SUFFIX,
+    check_controllers,
+    controller_specs,
+    get_controller,
+    load_control_models,
+)
 from hcdrnn.data.dataset import load_dataset
 from hcdrnn.errors import ConfigError
 from hcdrnn.experiments import figures, paper, prediction, tracking
@@ -21,10 +28,8 @@ PREDICTION_STAGES = ("table1", "table2", "table5", "fig5")
 CLOSED_LOOP = {**tracking.EXPERIMENTS, **tracking.ABLATIONS}  # stage name -> Experiment
 STAGES = PREDICTION_STAGES + tuple(CLOSED_LOOP)
 DEFAULT_STAGES = PREDICTION_STAGES + tuple(tracking.EXPERIMENTS)  # the ablations are opt-in
-# Control models: the arrays trained for H_p = 10 (checkpoints/<name>_hp10), see REPORT.md.
-CONTROL_SUFFIX = "_hp10"
 # Controllers drawn in the path and force figures (all are in the tables).
-FIGURE_CONTROLLERS = ("HCDRNN-NMPC", "DRNN-NMPC", "Linear MPC (ARX)", "Oracle NMPC (true plant)", "PID", "Sliding mode")
+FIGURE_CONTROLLERS = ("hcdrnn_nmpc", "drnn_nmpc", "arx_mpc", "oracle_nmpc", "pid", "sliding_mode")
 
 
 @dataclass(frozen=True)
@@ -33,7 +38,7 @@ class EvalOptions:
     data: Path = Path("data/stewart.h5")
     out: Path = Path("results")
     only: tuple[str, ...] = ()  # stages (PREDICTION_STAGES and CLOSED_LOOP names); empty: DEFAULT_STAGES
-    controllers: tuple[str, ...] = ()  # controller names; empty: all
+    controllers: tuple[str, ...] = ()  # controller identifiers (hcdrnn.control.registry); empty: all available
     progress: bool = True
     # where the closed-loop runs go (hcdrnn.parallel; one task per group of controllers, as many
     # groups as workers): worker processes (None: the CPU count; 1: this process), local or on Ray
@@ -113,16 +118,20 @@ def _prediction_stage(stage: str, zoo, dataset, out: Path) -> str:
 
 # ------------------------------------------------------------------------------ tracking
 def _controllers(opts: EvalOptions, dataset) -> dict:
-    names = [n for n in ("hcdrnn", "drnn", "mlp", "gru") if (opts.checkpoints / f"{n}{CONTROL_SUFFIX}").exists()]
-    control_zoo, _ = prediction.load_zoo(opts.checkpoints, [f"{n}{CONTROL_SUFFIX}" for n in names])
-    models = {name.removesuffix(CONTROL_SUFFIX): t.model for name, t in control_zoo.items()}
-    factories = tracking.controller_factories(default_params(), models, dataset)
+    """Identifier -> factory (:func:`tracking.controller_factories`) of ``opts.controllers``, or of every
+    registered controller whose control checkpoints are in ``opts.checkpoints``, in the registry's order."""
+    present = lambda s: all((opts.checkpoints / c / "best.pt").exists() for c in s.checkpoints)  # noqa: E731
     if opts.controllers:
-        unknown = sorted(set(opts.controllers) - set(factories))
-        if unknown:
-            raise ConfigError(f"unknown controller(s) {unknown}; available: {list(factories)}")
-        factories = {k: v for k, v in factories.items() if k in opts.controllers}
-    return factories
+        specs = [get_controller(n) for n in check_controllers(opts.controllers, "--controllers: ")]
+        for s in specs:
+            if not present(s):
+                raise ConfigError(f"controller {s.name!r} needs the control checkpoint(s) "
+                                  f"{[str(opts.checkpoints / c / 'best.pt') for c in s.checkpoints]}")
+    else:
+        specs = [s for s in controller_specs() if present(s)]
+    models = load_control_models(opts.checkpoints, [c for s in specs for c in s.checkpoints])
+    factories = tracking.controller_factories(default_params(), models, dataset)
+    return {k: v for k, v in factories.items() if k in {s.name for s in specs}}
 
 
 def _closed_loop_runs(opts: EvalOptions, experiments: list[str], dataset) -> tuple[list[tracking.Run], list[str]]:
@@ -133,12 +142,13 @@ def _closed_loop_runs(opts: EvalOptions, experiments: list[str], dataset) -> tup
     workers = opts.max_concurrent or os.cpu_count() or 1
     groups: list[list[str]] = [[] for _ in range(min(workers, len(factories)))]
     load = [0.0] * len(groups)
-    for name in sorted(factories, key=lambda n: -_expected_cost(n, factories[n])):  # longest first
+    for name in sorted(factories, key=lambda n: -get_controller(n).cost):  # longest first
         g = load.index(min(load))
         groups[g].append(name)
-        load[g] += _expected_cost(name, factories[name])
-    tasks = {" + ".join(g): {"checkpoints": str(opts.checkpoints), "data": str(opts.data), "run": g,
-                             "controllers": opts.controllers, "experiments": experiments} for g in groups if g}
+        load[g] += get_controller(name).cost
+    tasks = {" + ".join(get_controller(c).label for c in g): {
+        "checkpoints": str(opts.checkpoints), "data": str(opts.data), "run": g, "experiments": experiments}
+        for g in groups if g}
     outcomes = run_tasks(run_controllers, tasks, backend=opts.backend, max_concurrent=opts.max_concurrent,
                          ray_address=opts.ray_address, retries=0, progress=opts.progress, desc="closed loop")
     runs = [r for o in outcomes.values() if o.ok for r in o.value]
@@ -146,21 +156,11 @@ def _closed_loop_runs(opts: EvalOptions, experiments: list[str], dataset) -> tup
     return runs, [f"{k}: {o.error}" for k, o in outcomes.items() if not o.ok]
 
 
-# Rough solve time per step (ms, a batch of 4 experiments, one core) for balancing the workers.
-_COSTS = {"Oracle": 195.0, "GRU": 60.0, "HCDRNN-NMPC": 46.0, "MLP": 46.0, "DRNN": 40.0, "Fuzzy": 35.0,
-          "paper solver": 5.0, "ARX": 12.0}
-
-
-def _expected_cost(name: str, make) -> float:
-    cost = [v for k, v in _COSTS.items() if k in name]
-    return min(cost) if cost else (40.0 if tracking.is_nmpc(make) else 4.0)
-
-
 def run_controllers(task: dict) -> list[tracking.Run]:
     """A group of controllers on the experiments (a task of :func:`_closed_loop_runs`; runs in a worker):
     all of them on every experiment with the same fixed forces as one batched loop
     (:func:`tracking.run_experiments`); the NMPC ablations only for the NMPCs."""
-    opts = EvalOptions(Path(task["checkpoints"]), Path(task["data"]), controllers=tuple(task["controllers"]))
+    opts = EvalOptions(Path(task["checkpoints"]), Path(task["data"]), controllers=tuple(task["run"]))
     factories = _controllers(opts, load_dataset(opts.data))
     batches: dict[tuple, list[str]] = {}
     for name in task["experiments"]:
@@ -168,7 +168,7 @@ def run_controllers(task: dict) -> list[tracking.Run]:
         batches.setdefault((exp.fixed_forces, exp.nmpc_only), []).append(name)
     runs = []
     for (_, nmpc_only), names in batches.items():
-        makes = {c: factories[c] for c in task["run"] if tracking.is_nmpc(factories[c]) or not nmpc_only}
+        makes = {c: factories[c] for c in task["run"] if get_controller(c).nmpc or not nmpc_only}
         if not makes:
             continue
         torch.manual_seed(0)
@@ -182,12 +182,12 @@ def _tracking_outputs(runs: list[tracking.Run], out: Path) -> str:
     by_exp: dict[str, dict] = {}
     for r in runs:
         by_exp.setdefault(r.experiment, {})[r.controller] = r.result
-    detail = pd.DataFrame([{"experiment": r.experiment, "controller": r.controller, **r.metrics,
+    detail = pd.DataFrame([{"experiment": r.experiment, "controller": r.label, **r.metrics,
                             "diverged": r.result.failure or ""} for r in runs])
     write_table(out, "closed_loop_metrics", detail.set_index("experiment"), "All closed-loop metrics")
     if "two_frequency" in by_exp:
         df = tracking.error_range_table(runs, "two_frequency")
-        df.loc["paper (HCDRNN-NMPC)"] = [f"[{lo:.3e}, {hi:.3e}]" for lo, hi in paper.TABLE3.values()]
+        df.loc[f"paper ({get_controller('hcdrnn_nmpc').label})"] = [f"[{lo:.3e}, {hi:.3e}]" for lo, hi in paper.TABLE3.values()]
         text.append(write_table(out, "table3", df, "Table 3: tracking-error range (m) on x, y, z, two-frequency path (28)",
                                 ["Error = reference − position over the whole run; a diverged run's range is up to its stop."]))
     if "step" in by_exp:
@@ -195,14 +195,15 @@ def _tracking_outputs(runs: list[tracking.Run], out: Path) -> str:
                                 "Table 4: tracking-error range (m) on x, y, z, two-level step path (29)",
                                 ["The paper's Table 4 lost its values in the OCR; its text gives [-5.1, 5.5] (units unclear)."]))
     table6 = tracking.iae_table(runs)
-    table6["paper IAE"] = [paper.TABLE6.get(_paper_name(c)) for c in table6.index]
+    ids = {r.label: r.controller for r in runs}
+    table6["paper IAE"] = [paper.TABLE6.get(ids[c]) for c in table6.index]
     text.append(write_table(out, "table6", table6, "Table 6: IAE (eq. 25, mean |R − Y| over x, y, z, m)",
                             ["The paper does not say on which experiment its single IAE per controller was measured."]))
     text.append(write_table(out, "table6_effort", tracking.effort_table(runs),
                             "Control effort (mean Σ|ΔF| over the six legs per sample, N)",
                             ["Beside Table 6: an NMPC that chatters shows here, not in the IAE."]))
     text.append(_differences(runs))
-    text.append(_figures(by_exp, out))
+    text.append(_figures(by_exp, {r.controller: r.label for r in runs}, out))
     return "\n".join(text)
 
 
@@ -236,39 +237,36 @@ def _setup() -> str:
 def _differences(runs: list[tracking.Run]) -> str:
     """Measured IAE on path (27) against the paper's single IAE per controller, with the ratios."""
     sin = {r.controller: r.metrics["IAE xyz"] for r in runs if r.experiment == "sinusoid" and not r.result.failure}
+    label = {r.controller: r.label for r in runs}
     lines = ["## Where the closed-loop results differ from the paper", "", _setup()]
-    compared = [(c, sin[c], paper.TABLE6[_paper_name(c)]) for c in sin if _paper_name(c)]
+    compared = [(label[c], sin[c], paper.TABLE6[c]) for c in sin if c in paper.TABLE6]
     if compared:
         lines += ["IAE on path (27) (m, mean over x, y, z) against the paper's one IAE per controller (its experiment "
                   "is not stated):", ""]
         lines += [f"- {c}: measured {m:.2e}, paper {p:.2e}: {m / p:.3g}× the paper's" for c, m, p in compared]
-    learned = sorted((m, c) for c, m in sin.items() if "NMPC" in c or "MPC" in c)
+    learned = sorted((m, label[c]) for c, m in sin.items() if get_controller(c).nmpc)
     if learned:
         lines += ["", "The predictive controllers on path (27), best first: "
                   + ", ".join(f"{c} {m:.2e}" for m, c in learned) + "."]
-    oracle, hcdrnn = sin.get("Oracle NMPC (true plant)"), sin.get("HCDRNN-NMPC")
+    oracle, hcdrnn = sin.get("oracle_nmpc"), sin.get("hcdrnn_nmpc")
     if oracle is not None and hcdrnn is not None:
         lines += ["", f"The NMPC that knows the true plant (the oracle, (H_p, H_u) = {tracking.ORACLE_HORIZONS}) "
                       f"reaches {oracle:.2e} m on path (27), {oracle / 2.9e-8:.3g}× the paper's HCDRNN-NMPC IAE "
-                      f"(2.9e-8 m); the HCDRNN-NMPC measured here reaches {hcdrnn:.2e} m, {hcdrnn / oracle:.3g}× the "
-                      "oracle and " f"{hcdrnn / 2.9e-8:.3g}× the paper's. No learned model can beat the oracle on the "
+                      f"(2.9e-8 m); the {label['hcdrnn_nmpc']} measured here reaches {hcdrnn:.2e} m, "
+                      f"{hcdrnn / oracle:.3g}× the oracle and {hcdrnn / 2.9e-8:.3g}× the paper's. No learned model can beat the oracle on the "
                       "same plant and sampling, so the paper's figure needs a model about as good as the true plant "
                       "(docs/nmpc-formulation.md)."]
     return "\n".join(lines) + "\n"
 
 
-def _paper_name(controller: str) -> str | None:
-    return {"PID": "PID", "Sliding mode": "Sliding mode", "Fuzzy NMPC (TS)": "Fuzzy NMPC",
-            "DRNN-NMPC": "DRNN-NMPC", "HCDRNN-NMPC": "HCDRNN-NMPC"}.get(controller)
-
-
-def _figures(by_exp: dict[str, dict], out: Path) -> str:
+def _figures(by_exp: dict[str, dict], labels: dict[str, str], out: Path) -> str:
+    """Figures 6–13 of the runs ``by_exp[experiment][controller id]``, drawn under their ``labels``."""
     lines = ["## Figures 6–13"]
     numbers = {"sinusoid": (6, 7), "two_frequency": (8, 9), "step": (10, 11)}
     for exp, (n3d, nforce) in numbers.items():
         if exp not in by_exp:
             continue
-        subset = {k: v for k, v in by_exp[exp].items() if k in FIGURE_CONTROLLERS}
+        subset = {labels[k]: v for k, v in by_exp[exp].items() if k in FIGURE_CONTROLLERS}
         title = CLOSED_LOOP[exp].title
         save_figure(figures.path_3d(subset, f"Tracking the {title}"), out / f"fig{n3d}_{exp}_path.png")
         save_figure(figures.force_link(subset, f"Force on link 1, {title}"), out / f"fig{nforce}_{exp}_force1.png")
@@ -278,14 +276,14 @@ def _figures(by_exp: dict[str, dict], out: Path) -> str:
     if "disturbance" in by_exp:
         pulse = tracking.EXPERIMENTS["disturbance"].disturbances[0]
         window = (pulse.start, pulse.end)
-        subset = {k: v for k, v in by_exp["disturbance"].items() if k in FIGURE_CONTROLLERS}
+        subset = {labels[k]: v for k, v in by_exp["disturbance"].items() if k in FIGURE_CONTROLLERS}
         save_figure(figures.tracking_error(subset, "Disturbance rejection: 0.4 N on link 2, 1.0–1.4 s", window),
                     out / "fig12_disturbance.png")
         save_figure(figures.error_log(subset, "Tracking error, 0.4 N on link 2, 1.0–1.4 s", window),
                     out / "disturbance_error_log.png")
-        main = by_exp["disturbance"].get("HCDRNN-NMPC") or next(iter(by_exp["disturbance"].values()))
-        name = "HCDRNN-NMPC" if "HCDRNN-NMPC" in by_exp["disturbance"] else next(iter(by_exp["disturbance"]))
-        save_figure(figures.disturbance_figure(main, name, window), out / "fig13_disturbance_detail.png")
+        name = "hcdrnn_nmpc" if "hcdrnn_nmpc" in by_exp["disturbance"] else next(iter(by_exp["disturbance"]))
+        save_figure(figures.disturbance_figure(by_exp["disturbance"][name], labels[name], window),
+                    out / "fig13_disturbance_detail.png")
         lines += ["![Figure 12](fig12_disturbance.png)", "![error, log scale](disturbance_error_log.png)",
                   "![Figure 13](fig13_disturbance_detail.png)"]
     return "\n\n".join(lines) + "\n"

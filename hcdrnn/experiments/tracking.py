@@ -42,7 +42,6 @@ Judgement calls (REPORT.md and docs/results.md repeat them):
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -59,50 +58,37 @@ from hcdrnn.control import (
     Pulse,
     run_closed_loop,
 )
-from hcdrnn.control.baselines import ComputedTorqueController, PIDController, SlidingModeController
-from hcdrnn.control.fuzzy import fit_ts_fuzzy
-from hcdrnn.control.nmpc import NMPCController, NMPCProblem
-from hcdrnn.control.predictors import ArrayPredictor, HistoryModelPredictor, LinearPredictor, PlantPredictor, fit_arx
+from hcdrnn.control.registry import (  # noqa: F401 - the formulation constants, re-exported
+    ARRAY_STATE,
+    ARX_LAGS,
+    DISTURBANCE_GAIN,
+    HISTORY_MODEL_HP,
+    LEARNED_HORIZONS,
+    NMPC_ITERATIONS,
+    ORACLE_HORIZONS,
+    ORACLE_SUBSTEPS,
+    PREHISTORY_SAMPLES,
+    ControllerSpec,
+    ControlResources,
+    NMPCSetup,
+    controller_specs,
+    initial_force,
+    path_prehistory,
+)
 from hcdrnn.data.dataset import Dataset
 from hcdrnn.errors import ConfigError
-from hcdrnn.plant.dynamics import inverse_dynamics
 from hcdrnn.plant.params import StewartParams
 from hcdrnn.plant.trajectories import HOME_POSE, POSE_NAMES, Trajectory, paper_sinusoid, paper_step, paper_two_frequency
 
 
-# (H_p, H_u) of the NMPCs, from the horizon study on the tuning paths (bench/nmpc_formulation.py,
-# docs/nmpc-formulation.md) [J]. Learned models (arrays, ARX, TS fuzzy): H_p < 10 leaves the workspace
-# (H_p = 3) or errs 20× more (H_p = 5) on the tuning steps; at H_p = 10 the smooth-path IAE at
-# H_u = 5 is within 3 % of its H_u = 10 value (H_u = 2: 2.5–3.5× higher; H_u = 3: +7–13 % for the
-# ARX, TS fuzzy and MLP models), and H_u = 5 errs 32 % less than H_u = 10 on the steps. The oracle is
-# best at H_p = H_u = 10 (1.9e-8 m on the tuning path, against 1.1e-6 at (10, 5) and 5.5e-7 at the
-# former (3, 2)).
-HISTORY_MODEL_HP = 10
-LEARNED_HORIZONS = (HISTORY_MODEL_HP, 5)
-ORACLE_HORIZONS = (10, 10)
-NMPC_ITERATIONS = 1  # Gauss–Newton iterations per sample: the real-time iteration [J]
-# Samples of the path's own past (poses, and inverse-dynamics forces along it) that the NMPCs'
-# predictors start from, the recurrent arrays' state warmed along them [J]; 0: the plant at rest
-PREHISTORY_SAMPLES = 20
+# The NMPC formulation (horizons, pre-history, array state, κ, ARX lags, iterations) is the
+# controller registry's (hcdrnn.control.registry, where each judgement call is explained).
 # Reference samples past a path's end that every controller sees: the path's formula continued [J]
 PATH_PREVIEW = 10
 START_TRANSIENT = 0.2  # s: the metrics give the IAE before and after it apart
-# The arrays predict from their initial recurrent state at every step [J]: carried along the closed
-# loop, the DRNN family's state feeds each applied force back into the next prediction and the
-# forces alternate (tuning path, H_p = 10, H_u = 2: HCDRNN effort 4.4 N, 67 % of force steps change
-# sign; from the initial state 0.14 N, 2 %, the IAE 2 % lower; GRU unchanged or better).
-ARRAY_STATE = "initial"
-# κ of the NMPCs' offset-free disturbance estimate (integrating profile) [J]: on the tuning path at
-# (10, 5) κ = 0.3 cuts the IAE 10× (ARX) and 5× (HCDRNN) with 2–3 % of force steps changing sign;
-# κ = 0.5 gains ≤ 8 % more at 7–18 % sign changes; κ = 1 (the plain d(t)) chatters, 64–75 %, 7–8 N.
-DISTURBANCE_GAIN = 0.3
-# (n_y, n_u) of the ARX-MPC's model and of the control arrays (configs/*_hp10.toml) [J]: on the tuning
-# paths at (10, 5), κ = 0.3, the ARX-MPC errs 1.33e-6 m at (3, 4), 1.42e-6 at (4, 4), 6.4e-6 at (2, 3);
-# with the 0.3 N pulse 2.63e-6, 5.37e-6 (effort 0.79 N), 6.82e-6 (docs/nmpc-formulation.md §6).
-ARX_LAGS = (3, 4)
 STEP_REFERENCE_SMOOTHING = 0.9  # α of the reference trajectory in the step_smoothed ablation [J]
-PLANT_SUBSTEPS = 1  # RK4 steps per sample of the simulated plant [J]
-ORACLE_SUBSTEPS = PLANT_SUBSTEPS  # and inside the oracle's predictor: it predicts the plant exactly
+# RK4 steps per sample of the simulated plant [J]: the oracle's, so that it predicts the plant exactly
+PLANT_SUBSTEPS = ORACLE_SUBSTEPS
 
 
 @dataclass(frozen=True)
@@ -161,12 +147,18 @@ ABLATIONS = {
 
 @dataclass
 class Run:
-    """One controller on one experiment."""
+    """One controller (its registry identifier) on one experiment; ``label`` is what the tables and
+    figures show (default: the registered label; an unregistered name shows as itself)."""
 
     experiment: str
     controller: str
     result: ClosedLoopResult
     metrics: dict[str, Any] = field(default_factory=dict)
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.label:
+            self.label = next((s.label for s in controller_specs() if s.name == self.controller), self.controller)
 
 
 def initial_state(exp: Experiment, ref: Trajectory) -> tuple[torch.Tensor, torch.Tensor]:
@@ -176,37 +168,12 @@ def initial_state(exp: Experiment, ref: Trajectory) -> tuple[torch.Tensor, torch
     return home, torch.zeros_like(home)
 
 
-@dataclass(frozen=True)
-class NMPCSetup:
-    """How the NMPCs of :func:`controller_factories` are posed (defaults: the module's constants).
-
-    ``horizons`` maps controller names to ``(H_p, H_u)``, overriding :data:`LEARNED_HORIZONS` and
-    :data:`ORACLE_HORIZONS` (an array's H_p cannot exceed the levels it was trained for);
-    ``prehistory`` is the number of the path's past samples the predictors start from (0: the plant
-    at rest before t = 0); ``array_state`` and the disturbance estimate are those of
-    :class:`~hcdrnn.control.ArrayPredictor` and :class:`~hcdrnn.control.NMPCController`.
-    """
-
-    horizons: dict[str, tuple[int, int]] = field(default_factory=dict)
-    prehistory: int = PREHISTORY_SAMPLES
-    array_state: str = ARRAY_STATE  # ArrayPredictor(state=…): "carry" or "initial"
-    disturbance_gain: float = DISTURBANCE_GAIN  # κ of the offset-free estimate (0: off)
-    disturbance_profile: str = "integrating"
-    arx_lags: tuple[int, int] = ARX_LAGS  # (n_y, n_u) of the ARX-MPC's model
-
-    def __post_init__(self) -> None:
-        for name, hz in self.horizons.items():
-            if len(hz) != 2 or not 1 <= int(hz[1]) <= int(hz[0]):
-                raise ConfigError(f"horizons[{name!r}] must be (H_p, H_u) with 1 <= H_u <= H_p, got {hz}")
-        if self.prehistory < 0:
-            raise ConfigError(f"prehistory must be >= 0 samples, got {self.prehistory}")
-
-
 def prehistory(exps: Sequence[Experiment], plant: StewartParams, dt: float, samples: int) -> tuple[torch.Tensor, ...]:
     """Poses ``y(−L) … y(−1)`` and forces ``u(−L) … u(−1)`` (each (len(exps), L, 6)) before each
     experiment's start: the path's own past (at rest at the initial pose for a run that does not
-    start on its path) and ``u(τ)`` = the inverse-dynamics force at ``τ + 1``, so ``u(−1)`` is the
-    force the NMPCs assume at the first step."""
+    start on its path) and ``u(τ)`` = the inverse-dynamics force at ``τ + 1``
+    (:func:`~hcdrnn.control.registry.path_prehistory`), so ``u(−1)`` is the force the NMPCs assume
+    at the first step."""
     poses, forces = [], []
     for e in exps:
         ref = e.sample(dt, before=samples)
@@ -215,85 +182,60 @@ def prehistory(exps: Sequence[Experiment], plant: StewartParams, dt: float, samp
         else:
             q = torch.tensor([HOME_POSE], dtype=torch.float64).expand(samples + 1, 6)
             qd = qdd = torch.zeros_like(q)
-        poses.append(q[:-1])
-        forces.append(inverse_dynamics(q[1:], qd[1:], qdd[1:], plant))
+        past = path_prehistory(q, qd, qdd, plant)
+        poses.append(past[0])
+        forces.append(past[1])
     return torch.stack(poses), torch.stack(forces)
 
 
+def controller_factory(spec: ControllerSpec, resources: ControlResources) -> Callable[..., Any]:
+    """``make(u_init, experiment=None)``: the controller ``spec`` built fresh for a run (or a batch
+    of experiments, one per row); an NMPC takes the experiments' reference smoothing, fixed forces
+    and pre-history (``resources.setup``)."""
+    def make(u0, exp: Experiment | Sequence[Experiment] | None = None):
+        if not spec.nmpc:
+            return spec.build(resources)
+        rows = [exp] if isinstance(exp, Experiment) else list(exp or [Experiment("default", "", paper_sinusoid)])
+        fixed = {e.fixed_forces for e in rows}
+        if len(fixed) > 1:
+            raise ConfigError(f"one batch of experiments needs one set of fixed forces, got {sorted(fixed)}")
+        samples = resources.setup.prehistory
+        past = prehistory(rows, resources.plant, resources.dt, samples) if samples and spec.prehistory else None
+        return spec.build(resources, initial_force=u0, reference_smoothing=[e.reference_smoothing for e in rows],
+                          fixed_forces=fixed.pop(), prehistory=past)
+    return make
+
+
 def controller_factories(plant: StewartParams, models: dict[str, torch.nn.Module], dataset: Dataset | None,
-                         dt: float = 0.01, setup: NMPCSetup = NMPCSetup()) -> dict[str, Callable[[torch.Tensor], Any]]:
-    """Name -> ``make(u_init, experiment=None)``: every controller of the comparison, built fresh per run.
+                         dt: float = 0.01, setup: NMPCSetup = NMPCSetup()) -> dict[str, Callable[..., Any]]:
+    """Identifier -> ``make(u_init, experiment=None)`` (:func:`controller_factory`) of every registered
+    controller whose resources are here, in the registry's order.
 
-    ``models`` maps zoo names (``hcdrnn``, ``drnn``, ``mlp``, ``gru``, ``hcdrnn_paper``) to trained
-    predictor arrays; the linear ARX and TS fuzzy models are fitted here on the dataset's training
-    split; the oracle uses the true plant. The NMPCs take the experiment's reference smoothing, fixed
-    forces and pre-history (``setup``); ``make.nmpc`` tells the NMPCs from the rest.
+    ``models`` maps control checkpoint names (``hcdrnn_hp10``, …) to trained predictor arrays; the
+    ARX and TS fuzzy models are fitted on the dataset's training split on first use, then shared by
+    every run; the oracle uses the true plant.
     """
-    def nmpc(label, predictor, solver="gauss_newton", oracle=False):
-        hp, hu = setup.horizons.get(label, ORACLE_HORIZONS if oracle else LEARNED_HORIZONS)
-
-        def make(u0, exp: Experiment | Sequence[Experiment] | None = None):
-            rows = [exp] if isinstance(exp, Experiment) else list(exp or [Experiment("default", "", paper_sinusoid)])
-            fixed = {e.fixed_forces for e in rows}
-            if len(fixed) > 1:
-                raise ConfigError(f"one batch of experiments needs one set of fixed forces, got {sorted(fixed)}")
-            model = predictor(hp)
-            iterations = NMPC_ITERATIONS if solver == "gauss_newton" else None
-            problem = NMPCProblem(model, hp=hp, hu=hu, solver=solver, iterations=iterations, fixed_forces=fixed.pop())
-            smoothing = [e.reference_smoothing for e in rows]  # one per batch row
-            past = prehistory(rows, plant, dt, setup.prehistory) if setup.prehistory and not oracle else None
-            return NMPCController(problem, initial_force=u0, reference_smoothing=smoothing, prehistory=past,
-                                  disturbance_gain=setup.disturbance_gain, disturbance_profile=setup.disturbance_profile)
-        make.nmpc = True
-        return make
-
-    out: dict[str, Callable] = {}
-    labels = {"hcdrnn": "HCDRNN-NMPC", "drnn": "DRNN-NMPC", "mlp": "MLP-NMPC", "gru": "GRU-NMPC",
-              "hcdrnn_paper": "HCDRNN-NMPC (literal model)"}
-    for name, label in labels.items():
-        if name in models:
-            out[label] = nmpc(label, lambda hp, m=models[name]: ArrayPredictor(m, hp=hp, state=setup.array_state))
-    if "hcdrnn" in models:
-        label = "HCDRNN-NMPC (paper solver)"
-        out[label] = nmpc(label, lambda hp, m=models["hcdrnn"]: ArrayPredictor(m, hp=hp, state=setup.array_state),
-                          solver="paper")
-    if dataset is not None:  # fitted on first use only, then shared by every run
-        train = functools.cache(lambda: [(torch.as_tensor(r.pose), torch.as_tensor(r.forces))
-                                         for r in dataset.split("train")])
-        arx = functools.cache(lambda: fit_arx(train(), *setup.arx_lags))
-        fuzzy = functools.cache(lambda: fit_ts_fuzzy(train()))
-        out["Linear MPC (ARX)"] = nmpc("Linear MPC (ARX)", lambda hp: LinearPredictor(arx().A, arx().B, arx().c, hp=hp))
-        out["Fuzzy NMPC (TS)"] = nmpc("Fuzzy NMPC (TS)", lambda hp: HistoryModelPredictor(
-            fuzzy().predict, hp=hp, n_u=fuzzy().config.n_u, n_y=fuzzy().config.n_y))
-    out["Oracle NMPC (true plant)"] = nmpc("Oracle NMPC (true plant)",
-                                           lambda hp: PlantPredictor(plant, dt, substeps=ORACLE_SUBSTEPS, hp=hp), oracle=True)
-    out["PID"] = lambda u0, exp=None: PIDController(plant, dt=dt)
-    out["Sliding mode"] = lambda u0, exp=None: SlidingModeController(plant)
-    out["Computed torque (model-based)"] = lambda u0, exp=None: ComputedTorqueController(plant)
-    return out
+    resources = ControlResources(plant, dt, models, dataset, setup)
+    return {s.name: controller_factory(s, resources) for s in controller_specs() if resources.has(s)}
 
 
-def is_nmpc(make: Callable) -> bool:
-    """Whether a factory of :func:`controller_factories` builds an NMPC."""
-    return getattr(make, "nmpc", False)
-
-
-def _start(exp: Experiment, ref: Trajectory, plant: StewartParams) -> tuple[torch.Tensor, ...]:
-    """Initial pose, rate and force ``u(−1)`` (each (1, 6)) of an experiment."""
+def initial_conditions(exp: Experiment, ref: Trajectory, plant: StewartParams) -> tuple[torch.Tensor, ...]:
+    """Initial pose, rate and force ``u(−1)`` (each (1, 6)) of an experiment
+    (:func:`~hcdrnn.control.registry.initial_force`: on a path, the force of its acceleration)."""
     q0, qd0 = initial_state(exp, ref)
-    u0 = inverse_dynamics(q0, qd0, ref.pose_ddot[:1] if exp.start_on_path else torch.zeros_like(q0), plant)
-    return q0, qd0, u0
+    return q0, qd0, initial_force(plant, q0, qd0, ref.pose_ddot[:1] if exp.start_on_path else None)
 
 
 def run_experiment(exp: Experiment, make, plant: StewartParams, dt: float = 0.01,
-                   preview: int = PATH_PREVIEW) -> ClosedLoopResult:
+                   preview: int = PATH_PREVIEW, steps: int | None = None) -> ClosedLoopResult:
     """One controller on one experiment; the run stops where the plant leaves its workspace. The
-    controller sees ``preview`` samples of the path's formula past its end (the run stops at the end)."""
+    controller sees ``preview`` samples of the path's formula past its end (the run stops at the end,
+    or after its first ``steps`` samples)."""
     ref = exp.path(dt)
-    q0, qd0, u0 = _start(exp, ref, plant)
+    q0, qd0, u0 = initial_conditions(exp, ref, plant)
     config = ClosedLoopConfig(dt=dt, substeps=PLANT_SUBSTEPS, disturbances=exp.disturbances)
     return run_closed_loop(plant, make(u0, exp), exp.sample(dt, after=preview), config, initial_pose=q0,
-                           initial_rate=qd0, stop_on_failure=True, steps=len(ref))
+                           initial_rate=qd0, stop_on_failure=True, steps=len(ref) if steps is None else steps)
 
 
 def run_experiments(exps: Sequence[Experiment], makes: dict[str, Callable], plant: StewartParams,
@@ -322,7 +264,7 @@ def run_experiments(exps: Sequence[Experiment], makes: dict[str, Callable], plan
     batch = Trajectory(torch.arange(n, dtype=torch.float64) * dt, stack([padded(r.pose, True) for r in longer]),
                        stack([padded(r.pose_dot, False) for r in longer]),
                        stack([padded(r.pose_ddot, False) for r in longer]), "batch")
-    q0, qd0, u0 = (torch.cat(x) for x in zip(*(_start(e, r, plant) for e, r in zip(exps, refs))))
+    q0, qd0, u0 = (torch.cat(x) for x in zip(*(initial_conditions(e, r, plant) for e, r in zip(exps, refs))))
     bank = ControllerBank({name: make(u0, exps) for name, make in makes.items()}, rows=len(exps))
     result = run_closed_loop(plant, bank, batch, ClosedLoopConfig(dt=dt, substeps=PLANT_SUBSTEPS),
                              initial_pose=q0.repeat(k, 1), initial_rate=qd0.repeat(k, 1), mask_failures=True,
@@ -368,7 +310,7 @@ def error_range_table(runs: list[Run], experiment: str) -> pd.DataFrame:
         text = f"[{r.metrics[f'e{a} min']:.3e}, {r.metrics[f'e{a} max']:.3e}]"
         return text + (f" until divergence at {float(r.result.t[-1]):.2f} s" if r.result.failure else "")
 
-    rows = {r.controller: {a: cell(r, a) for a in "xyz"} for r in runs if r.experiment == experiment}
+    rows = {r.label: {a: cell(r, a) for a in "xyz"} for r in runs if r.experiment == experiment}
     return pd.DataFrame.from_dict(rows, orient="index").rename_axis("controller")
 
 
@@ -378,7 +320,7 @@ def effort_table(runs: list[Run]) -> pd.DataFrame:
     def cell(r: Run):
         return f"diverged at {float(r.result.t[-1]):.2f} s" if r.result.failure else r.metrics["effort |dF| (N)"]
 
-    df = pd.DataFrame([{"controller": r.controller, "experiment": r.experiment, "effort": cell(r)} for r in runs])
+    df = pd.DataFrame([{"controller": r.label, "experiment": r.experiment, "effort": cell(r)} for r in runs])
     return df.pivot(index="controller", columns="experiment", values="effort")
 
 
@@ -388,5 +330,5 @@ def iae_table(runs: list[Run]) -> pd.DataFrame:
     def cell(r: Run):
         return f"diverged at {float(r.result.t[-1]):.2f} s" if r.result.failure else r.metrics["IAE xyz"]
 
-    df = pd.DataFrame([{"controller": r.controller, "experiment": r.experiment, "IAE": cell(r)} for r in runs])
+    df = pd.DataFrame([{"controller": r.label, "experiment": r.experiment, "IAE": cell(r)} for r in runs])
     return df.pivot(index="controller", columns="experiment", values="IAE")
