@@ -1,14 +1,15 @@
 """The controller registry: every spec builds and steps, names are checked, evaluate and the
-Monte-Carlo study read it."""
+Monte-Carlo study read it, and load_controller's object behaves as the harness's controller."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
-from hcdrnn.control import Controller, ReferenceWindow, get_controller, initial_force, list_controllers
+from hcdrnn.control import Controller, ReferenceWindow, get_controller, initial_force, list_controllers, load_controller
 from hcdrnn.control.base import Measurement
 from hcdrnn.control.registry import (
     ControllerSpec,
@@ -95,6 +96,8 @@ def test_typos_and_labels_are_refused_with_the_valid_identifiers():
         with pytest.raises(ConfigError, match=r"study\.controllers: unknown controller") as err:
             mc.parse_study({"study": {"controllers": ["pid", bad]}}, "study.toml")
         assert valid in str(err.value)
+        with pytest.raises(ConfigError, match="unknown controller"):
+            load_controller(bad, CHECKPOINTS)
     assert check_controllers(["pid", "oracle_nmpc"]) == ["pid", "oracle_nmpc"]
     with pytest.raises(ConfigError, match=r"--controllers: unknown controller\(s\) \['pdi'\]"):
         check_controllers(["pdi"], "--controllers: ")
@@ -115,3 +118,74 @@ def test_the_monte_carlo_study_file_names_registered_controllers():
     assert check_controllers(study.controllers) == list(study.controllers)
     with pytest.raises(ConfigError, match="needs the checkpoint"):
         mc.check_available(mc.Study(controllers=("mlp_nmpc",)), "/nonexistent", "/nonexistent.h5")
+
+
+# ------------------------------------------------------------------------------ load_controller
+def test_loop_controller_reproduces_the_harness_with_a_path_and_rates():
+    """PID through load_controller, fed a Trajectory and the pose rate, equals tracking.run_experiment."""
+    exp, n = tracking.EXPERIMENTS["disturbance"], 40
+    harness = tracking.run_experiment(exp, tracking.controller_factories(PLANT, {}, None)["pid"], PLANT, steps=n)
+    ctrl = load_controller("pid", CHECKPOINTS)
+    path = exp.sample(0.01, after=tracking.PATH_PREVIEW)
+    forces = [ctrl.step(harness.pose[0, k], path, pose_rate=harness.pose_dot[0, k]) for k in range(n)]
+    torch.testing.assert_close(torch.stack(forces), harness.requested[0], rtol=0, atol=1e-12)
+    assert ctrl.info is not None and ctrl.last_force.shape == (1, 6)
+
+
+def test_loop_controller_keeps_the_callers_type_and_batch_and_restarts_on_reset():
+    ctrl = load_controller("oracle_nmpc", CHECKPOINTS, setup=tracking.NMPCSetup(horizons={"oracle_nmpc": (3, 2)}))
+    assert ctrl.horizon == 3 and ctrl.spec is get_controller("oracle_nmpc")
+    path = paper_sinusoid(0.01, duration=0.1)
+    window = path.pose[:4].numpy()
+    first = ctrl.step(path.pose[0].numpy(), window, pose_rate=path.pose_dot[0].numpy())
+    assert isinstance(first, np.ndarray) and first.shape == (6,)
+    second = ctrl.step(path.pose[1], path.pose[1:5], pose_rate=path.pose_dot[1])
+    assert isinstance(second, torch.Tensor) and second.shape == (6,)
+    with pytest.raises(ConfigError, match="1 row"):
+        ctrl.step(path.pose[:2], path.pose[:4], pose_rate=path.pose_dot[:2])
+    ctrl.reset()
+    again = ctrl.step(path.pose[0].numpy(), window, pose_rate=path.pose_dot[0].numpy())
+    np.testing.assert_array_equal(again, first)  # the same run from the start
+    ctrl.reset()
+    batch = ctrl.step(path.pose[:2], torch.stack([path.pose[:4], path.pose[1:5]]), pose_rate=path.pose_dot[:2])
+    assert batch.shape == (2, 6)
+    torch.testing.assert_close(batch[0], torch.from_numpy(first), rtol=0, atol=1e-12)  # rows are independent
+
+
+def test_loop_controller_starts_from_the_force_that_holds_the_first_pose():
+    ctrl = load_controller("hcdrnn_nmpc", CHECKPOINTS)
+    seen = []
+    step = ctrl.controller.step
+    ctrl.controller.step = lambda m, r: seen.append(m.last_forces.clone()) or step(m, r)
+    path = paper_sinusoid(0.01, duration=0.2)
+    pose, rate = path.pose[0], path.pose_dot[0]
+    force = ctrl.step(pose, path.pose[:11], pose_rate=rate)
+    torch.testing.assert_close(seen[0], initial_force(PLANT, pose[None], rate[None]), rtol=0, atol=0)
+    ctrl.step(pose, path.pose[1:12])
+    torch.testing.assert_close(seen[1], force[None], rtol=0, atol=0)  # then the force it returned (inside the bounds)
+    ctrl.reset(initial_force=torch.full((6,), 5.0, dtype=D))
+    ctrl.step(pose, path.pose[:11])
+    torch.testing.assert_close(seen[2], torch.full((1, 6), 5.0, dtype=D))
+
+
+@pytest.mark.parametrize("name, kwargs, match", [
+    ("pid", {"reference": "poses"}, "rate and acceleration"),
+    ("pid", {"rate": False}, "pose rate"),
+    ("oracle_nmpc", {"rate": False}, "pose rate"),
+    ("hcdrnn_nmpc", {"reference": "short"}, "11 poses"),
+])
+def test_loop_controller_refuses_what_the_controller_cannot_use(name, kwargs, match):
+    ctrl = load_controller(name, CHECKPOINTS)
+    path = paper_sinusoid(0.01, duration=0.2)
+    reference = {"poses": path.pose[: ctrl.horizon + 1], "short": path.pose[:5]}.get(kwargs.get("reference"), path)
+    with pytest.raises(ConfigError, match=match):
+        ctrl.step(path.pose[0], reference, pose_rate=path.pose_dot[0] if kwargs.get("rate", True) else None)
+
+
+def test_load_controller_needs_the_dataset_for_the_fitted_models():
+    with pytest.raises(ConfigError, match="data=PATH"):
+        load_controller("arx_mpc", CHECKPOINTS)
+    with pytest.raises(ConfigError, match="missing control checkpoint"):
+        load_controller("hcdrnn_nmpc", "/nonexistent")
+    with pytest.raises(ConfigError, match="prehistory"):
+        load_controller("hcdrnn_nmpc", CHECKPOINTS, prehistory=(torch.zeros(5, 6), torch.zeros(4, 6)))

@@ -1,6 +1,7 @@
 """Controllers and the closed-loop harness: the NMPC and the baselines share one step interface.
 
-Every controller of the comparison is registered by identifier (:mod:`hcdrnn.control.registry`).
+Every controller of the comparison is registered by identifier (:mod:`hcdrnn.control.registry`);
+:func:`load_controller` builds one as the experiments do, for a loop of one's own.
 """
 
 from hcdrnn.control.base import Controller, Measurement, ReferenceWindow, StepInfo
@@ -16,6 +17,7 @@ from hcdrnn.control.harness import (
     iae,
     run_closed_loop,
 )
+from hcdrnn.control.loader import LoopController, load_controller
 from hcdrnn.control.nmpc import NMPCController, NMPCProblem, NMPCResult
 from hcdrnn.control.predictors import (
     ArrayPredictor,
@@ -46,6 +48,7 @@ __all__ = [
     "ControllerSpec",
     "HistoryModelPredictor",
     "LinearPredictor",
+    "LoopController",
     "Measurement",
     "NMPCController",
     "NMPCProblem",
@@ -66,6 +69,7 @@ __all__ = [
     "iae",
     "initial_force",
     "list_controllers",
+    "load_controller",
     "pid_gains",
     "run_closed_loop",
 ]
