@@ -16,6 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hcdrnn.data import csv_io
 from hcdrnn.data import dataset as dsmod
 from hcdrnn.data.dataset import (
     FORMAT_VERSION,
@@ -542,7 +543,7 @@ def _fail_on_second_trajectory(original):
             ("create_dataset", lambda f: _fail_on_call(f, 5, RuntimeError("disk on fire"))),
             RuntimeError,
         ),
-        (".csv", dsmod, ("_csv_rows", _fail_on_second_trajectory), RuntimeError),
+        (".csv", csv_io, ("_csv_rows", _fail_on_second_trajectory), RuntimeError),
         (".h5", os, ("replace", lambda f: _fail_on_call(f, 1, OSError(28, "No space left on device"))), DatasetError),
         (".csv", os, ("fsync", lambda f: _fail_on_call(f, 1, OSError(5, "Input/output error"))), DatasetError),
     ],
