@@ -14,6 +14,7 @@ from hcdrnn.control.base import Controller, Measurement, ReferenceWindow
 from hcdrnn.control.harness import iae, run_closed_loop
 from hcdrnn.control.nmpc import NMPCController, NMPCProblem
 from hcdrnn.control.predictors import ArrayPredictor, LinearPredictor, PlantPredictor, Predictor, fit_arx
+from hcdrnn.errors import SimulationError, WorkspaceError
 from hcdrnn.models import build_model
 from hcdrnn.plant import default_params, inverse_dynamics
 from hcdrnn.plant.trajectories import HOME_POSE, Trajectory, paper_sinusoid, time_grid
@@ -355,23 +356,58 @@ def test_forces_always_finite_bounded_and_rate_limited(seed, scale, solver, pose
 
 
 class _Broken:
+    """A predictor whose ``predict`` raises ``error``."""
+
     hp, dtype = 3, D
+
+    def __init__(self, error: BaseException | None = None) -> None:
+        self.error = error
 
     def reset(self, batch=1): ...
     def observe(self, measurement, last_force): ...
     def commit(self, forces): ...
     def predict(self, forces):
-        raise RuntimeError("model failure")
+        raise self.error
 
 
-def test_solver_failure_holds_the_last_input():
-    ctl = NMPCController(NMPCProblem(_Broken(), solver="gauss_newton"))
+NUMERICAL = {
+    "torch-linalg": torch.linalg.LinAlgError("linalg.solve: the system is singular"),
+    "numpy-linalg": np.linalg.LinAlgError("Singular matrix"),
+    "floating-point": FloatingPointError("overflow encountered in matmul"),
+    "simulation": SimulationError("simulation diverged (non-finite state) at step 2, sample 0"),
+    "workspace": WorkspaceError("leg 3 at sample 0 is 0.41 m long, beyond its 0.4 m limit"),
+}
+
+
+@pytest.mark.parametrize("solver", ["paper", "gauss_newton"])
+@pytest.mark.parametrize("kind", list(NUMERICAL))
+def test_numerical_failure_of_the_model_holds_the_last_input_and_is_counted(kind, solver):
+    error = NUMERICAL[kind]
+    ctl = NMPCController(NMPCProblem(_Broken(error), solver=solver))
     assert isinstance(ctl, Controller)
+    ctl.reset(2)
+    last = torch.tensor([[7.0] * 6, [9.0] * 6], dtype=D)
+    for step in range(1, 3):
+        forces, info = ctl.step(meas(HOME.expand(2, 6), last), window(HOME.expand(2, 3, 6)))
+        torch.testing.assert_close(forces, last)
+        assert info.fallback and info.extra["fallback_rows"] == 2
+        assert info.extra["error"] == f"{type(error).__name__}: {error}"
+        assert ctl.fallbacks == 2 * step
+
+
+@pytest.mark.parametrize(
+    "error",
+    [TypeError("unsupported operand type(s) for +: 'Tensor' and 'str'"), RuntimeError("shape '[1, 3, 6]' is invalid"),
+     KeyError("pose"), ZeroDivisionError("division by zero")],
+    ids=["TypeError", "RuntimeError", "KeyError", "ZeroDivisionError"],
+)
+def test_programming_error_of_the_model_propagates(error):
+    ctl = NMPCController(NMPCProblem(_Broken(error), solver="gauss_newton"))
     ctl.reset(1)
-    last = torch.full((1, 6), 7.0, dtype=D)
-    forces, info = ctl.step(meas(HOME, last), window(HOME.expand(1, 3, 6)))
-    torch.testing.assert_close(forces, last)
-    assert info.fallback and "model failure" in info.extra["error"]
+    with pytest.raises(type(error)) as info:
+        ctl.step(meas(HOME, torch.full((1, 6), 7.0, dtype=D)), window(HOME.expand(1, 3, 6)))
+    assert info.value is error
+    assert ctl.fallbacks == 0
 
 
 class _NaNRow(_Broken):

@@ -71,12 +71,23 @@ from torch import Tensor
 
 from hcdrnn.control.base import Measurement, ReferenceWindow, StepInfo
 from hcdrnn.control.predictors import Predictor
-from hcdrnn.errors import ConfigError
+from hcdrnn.errors import ConfigError, SimulationError, WorkspaceError
 
-__all__ = ["NMPCController", "NMPCProblem", "NMPCResult"]
+__all__ = ["NUMERICAL_FAILURES", "NMPCController", "NMPCProblem", "NMPCResult"]
 
 INF = math.inf
 Bound = float | Sequence[float]
+
+# What a predictor or solver raises when the numbers fail rather than the code: a singular or
+# non-converging linear algebra routine, a floating-point trap, a model of the plant that diverged or
+# left its workspace. NMPCController.step holds u(t−1) on these; every other exception propagates.
+NUMERICAL_FAILURES: tuple[type[Exception], ...] = (
+    torch.linalg.LinAlgError,
+    np.linalg.LinAlgError,
+    FloatingPointError,
+    SimulationError,
+    WorkspaceError,
+)
 
 
 @dataclass
@@ -463,9 +474,10 @@ class NMPCController:
 
     The forces returned are always finite, inside ``[u_min, u_max]`` and within ``Δu_max`` of
     ``u(t−1)``: rows whose measurement, reference, predictions or solution are non-finite, and all
-    rows when the solver raises, hold ``u(t−1)`` (``StepInfo.fallback``, ``info.extra["fallback_rows"]``;
-    the reason in ``info.extra["error"]``); ``fallbacks`` counts such rows over the run, and the
-    controller carries on planning at the next step.
+    rows when the predictor or solver raises one of :data:`NUMERICAL_FAILURES`, hold ``u(t−1)``
+    (``StepInfo.fallback``, ``info.extra["fallback_rows"]``; the reason in ``info.extra["error"]``);
+    ``fallbacks`` counts such rows over the run, and the controller carries on planning at the next
+    step. Any other exception (a bug, a predictor of the wrong shape) propagates.
 
     Parameters
     ----------
@@ -583,7 +595,7 @@ class NMPCController:
             finite = lambda x: np.isfinite(x.detach().numpy().reshape(batch, -1)).all(1)  # noqa: E731
             ok = (finite(measurement.pose) & finite(measurement.pose_dot) & finite(R) & finite(result.U)
                   & finite(result.Y) & finite(result.cost))
-        except Exception as exc:  # any failure of the model or solver: hold the last feasible input
+        except NUMERICAL_FAILURES as exc:  # the numbers failed: hold the last feasible input
             error = f"{type(exc).__name__}: {exc}"
         # the rest in NumPy (the same operations as NMPCProblem.project and expand, a few µs each)
         npy = _NumpySolver.of(p)
@@ -593,7 +605,7 @@ class NMPCController:
         plan = npy.project(plan, up)  # belt and braces: inside the box and rate set whatever happened
         try:
             p.predictor.commit(torch.from_numpy(plan[:, npy.idx]))
-        except Exception as exc:  # pragma: no cover - a predictor that cannot store its plan
+        except NUMERICAL_FAILURES as exc:  # pragma: no cover - a predictor whose state update failed numerically
             error = error or f"{type(exc).__name__}: {exc}"
         plan = torch.from_numpy(plan)
         forces = plan[:, 0]
