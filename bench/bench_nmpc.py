@@ -474,7 +474,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from hcdrnn.data import load_dataset
     from hcdrnn.errors import HcdrnnError
-    from hcdrnn.experiments.output import write_text
+    from hcdrnn.output import write_text
     from hcdrnn.experiments.tracking import EXPERIMENTS
 
     if args.experiment not in EXPERIMENTS:

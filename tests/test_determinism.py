@@ -86,7 +86,7 @@ def test_same_seed_same_weights(two_runs, datasets, tmp_path):
 
 
 def test_same_checkpoint_same_results_tables(two_runs, datasets, tmp_path):
-    from hcdrnn.experiments.output import write_table
+    from hcdrnn.output import write_table
     from hcdrnn.experiments.prediction import load_zoo, step_mse, table5
 
     fresh = datasets[2]  # another dataset: the MSEs are computed now, not read from the checkpoint

@@ -7,7 +7,7 @@ import torch
 import evaluate
 import train
 from hcdrnn.data import GeneratorConfig, generate_dataset, save_dataset
-from hcdrnn.experiments.output import markdown_table
+from hcdrnn.output import markdown_table
 
 torch.set_num_threads(1)
 

@@ -551,7 +551,7 @@ def report_section(res: StudyResult, table_md: str) -> str:
 
 def insert_section(report: Path, section: str) -> Path:
     """Insert or replace the Monte-Carlo section of ``report`` between the markers (atomically)."""
-    from hcdrnn.experiments.output import write_text
+    from hcdrnn.output import write_text
 
     text = report.read_text(encoding="utf-8") if report.exists() else ""
     begin, end = text.find(MARKERS[0]), text.find(MARKERS[1])
@@ -566,7 +566,7 @@ def insert_section(report: Path, section: str) -> Path:
 
 def write_outputs(res: StudyResult, out: str | os.PathLike) -> Path:
     """Table 7 (.md/.csv), the per-scenario CSVs, Figure 14 and the REPORT.md section; return REPORT.md."""
-    from hcdrnn.experiments.output import atomic_write, save_figure, write_table
+    from hcdrnn.output import atomic_write, save_figure, write_table
 
     out = Path(out)
     st = res.study

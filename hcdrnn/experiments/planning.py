@@ -30,7 +30,7 @@ from hcdrnn.errors import ConfigError
 from hcdrnn.models.array import EXTRAPOLATION, PredictorArray, make_windows
 from hcdrnn.plant.params import StewartParams
 from hcdrnn.plant.simulate import simulate
-from hcdrnn.train.loop import stack_streams
+from hcdrnn.train.windows import stack_streams
 
 __all__ = [
     "Origins", "PLAN_FORCE_BOUNDS", "PLAN_RATE", "arx_model", "best_arx_window", "extrapolation_model",

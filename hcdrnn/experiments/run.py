@@ -13,7 +13,7 @@ from tqdm.auto import tqdm
 from hcdrnn.data.dataset import load_dataset
 from hcdrnn.errors import ConfigError
 from hcdrnn.experiments import figures, paper, prediction, tracking
-from hcdrnn.experiments.output import save_figure, write_table, write_text
+from hcdrnn.output import save_figure, write_table, write_text
 from hcdrnn.parallel import run_tasks
 from hcdrnn.plant.params import default_params
 

@@ -8,17 +8,10 @@ from hcdrnn.train.checkpoint import (
     save_checkpoint,
 )
 from hcdrnn.train.config import TrainConfig, load_toml, resolve_config, write_config
-from hcdrnn.train.loop import (
-    Trainer,
-    evaluate,
-    make_trainer,
-    prepare_array,
-    run_training,
-    train_epoch,
-    trajectory_windows,
-    uses_dead_zone,
-)
+from hcdrnn.train.loop import evaluate, prepare_array, run_training, train_epoch
 from hcdrnn.train.sweep import expand_trials, load_sweep, run_sweep
+from hcdrnn.train.trainer import Trainer, make_trainer, uses_dead_zone
+from hcdrnn.train.windows import trajectory_windows
 
 __all__ = [
     "FORMAT_VERSION",

@@ -188,7 +188,7 @@ def check_resumable(ckpt: dict[str, Any], where: str = "checkpoint") -> None:
     :func:`validate_checkpoint`, its train config, RNG state and metrics have their types, and its
     optimizer and annealer state load into a fresh trainer of its config (built on the meta device)."""
     from hcdrnn.train.config import TrainConfig
-    from hcdrnn.train.loop import make_trainer
+    from hcdrnn.train.trainer import make_trainer
 
     validate_checkpoint(ckpt, where)
     rng = ckpt["rng"]["torch"]

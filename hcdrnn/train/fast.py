@@ -24,6 +24,7 @@ from torch import Tensor
 
 from hcdrnn.models import PredictorArray, Windows
 from hcdrnn.optim.array import compiled
+from hcdrnn.train.windows import stack_streams
 
 __all__ = ["compiled_predict_step", "evaluate_splits", "run_steps"]
 
@@ -74,8 +75,6 @@ def evaluate_splits(
     tables : per split, ``(H_p, n_out)`` MSE in normalised pose units (None for an empty split)
     kept : per ``keep`` pair, its predictions ``(W, H_p, n_out)``
     """
-    from hcdrnn.train.loop import stack_streams
-
     array.eval()
     flat = [w for split in splits for w in split]
     if not flat:

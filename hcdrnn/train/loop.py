@@ -8,9 +8,10 @@
   ``|e|``. Other members (MLP, GRU) learn by Adam on the MSE in network units.
 * ``streams = 1``: one online pass per trajectory (dead zone), one Adam step per trajectory
   (backpropagation through the whole trajectory). ``streams = B > 1``: the trajectories' windows are
-  cut into contiguous chunks (:func:`chunk_windows`), each run from a fresh recurrent state (its first
-  window still holds the real ``n_y``/``n_u`` history), and the chunks run as a batch of independent
-  streams, time step by time step (:func:`stack_streams`): every dead-zone step updates all ``G``
+  cut into contiguous chunks (:func:`~hcdrnn.train.windows.chunk_windows`), each run from a fresh
+  recurrent state (its first window still holds the real ``n_y``/``n_u`` history), and the chunks run
+  as a batch of independent streams, time step by time step
+  (:func:`~hcdrnn.train.windows.stack_streams`): every dead-zone step updates all ``G``
   networks from the mini-batch of the ``<= B`` chunks active at that step (the mean of the per-sample
   updates); Adam takes one step per mini-batch of ``<= B`` chunks.
 * Evaluation never chunks: each trajectory runs whole from a fresh state (``streams > 1``: up to ``B``
@@ -49,12 +50,14 @@ from tqdm import tqdm
 
 from hcdrnn.data import Dataset, TrajectoryRecord, split_validation
 from hcdrnn.errors import ConfigError, DivergenceError
-from hcdrnn.models import DRNN, HCDRNN, PredictorArray, Windows, build_model, make_windows
-from hcdrnn.optim import ChaosAnnealer, DeadZone, dead_zone_array_epoch, dead_zone_params
+from hcdrnn.models import PredictorArray, Windows, build_model
+from hcdrnn.optim import dead_zone_array_epoch
 from hcdrnn.train.checkpoint import FORMAT_VERSION, normalisation_of, remove_stale_temps, save_checkpoint
 from hcdrnn.train.config import TrainConfig
 from hcdrnn.train.events import open_summary_writer
 from hcdrnn.train.fast import evaluate_splits, run_steps
+from hcdrnn.train.trainer import Trainer, make_trainer, uses_dead_zone
+from hcdrnn.train.windows import chunk_length, chunk_windows, stack_streams, trajectory_windows
 
 __all__ = [
     "Trainer",
@@ -72,68 +75,7 @@ __all__ = [
 ]
 
 
-def trajectory_windows(
-    records: Sequence[TrajectoryRecord], array: PredictorArray, device: str | torch.device = "cpu"
-) -> list[Windows]:
-    """One :class:`Windows` per trajectory, fields ``(1, W, …)`` (a batch of one stream), float32."""
-    cfg = array.config
-    out = []
-    for rec in records:
-        pose = torch.as_tensor(rec.pose, dtype=torch.float32)
-        forces = torch.as_tensor(rec.forces, dtype=torch.float32)
-        w = make_windows(pose, forces, cfg.n_u, cfg.n_y, cfg.hp)
-        out.append(Windows(*(x.unsqueeze(0).to(device) for x in w)))
-    return out
-
-
 ADAM_CHUNK = 64  # windows per chunk of Adam members with streams > 1 and chunk = 0
-
-
-def chunk_length(lengths: Sequence[int], streams: int) -> int:
-    """The shortest chunk length ``L`` that cuts trajectories of ``lengths`` windows into at most
-    ``streams`` chunks (``sum ceil(W_i / L) <= streams``; one chunk per trajectory if there are more
-    trajectories than streams)."""
-    lengths = [int(n) for n in lengths if n > 0]
-    if not lengths:
-        return 1
-    lo, hi = 1, max(lengths)
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if sum(-(-n // mid) for n in lengths) <= streams:
-            hi = mid
-        else:
-            lo = mid + 1
-    return lo
-
-
-def chunk_windows(windows: Sequence[Windows], length: int) -> list[Windows]:
-    """Cut each trajectory's windows ``(1, W, …)`` into contiguous chunks ``(1, <= length, …)``, in
-    order; the chunks cover every window exactly once."""
-    if length < 1:
-        raise ConfigError(f"chunk length must be >= 1, got {length}")
-    out = []
-    for w in windows:
-        for start in range(0, w.forces.shape[1], length):
-            out.append(Windows(*(x[:, start : start + length] for x in w)))
-    return out
-
-
-def stack_streams(chunks: Sequence[Windows]) -> tuple[Windows, list[int]]:
-    """Batch windows ``(1, W_i, …)`` as streams ``(B, max W_i, …)``, longest first (stable), padded at
-    the end with zeros; returns the batch and the valid lengths (non-increasing)."""
-    order = sorted(range(len(chunks)), key=lambda i: -chunks[i].forces.shape[1])
-    lengths = [chunks[i].forces.shape[1] for i in order]
-    t_max = lengths[0]
-    fields = []
-    for f in range(4):
-        parts = []
-        for i in order:
-            x = chunks[i][f]
-            if x.shape[1] < t_max:
-                x = torch.cat([x, x.new_zeros(1, t_max - x.shape[1], *x.shape[2:])], dim=1)
-            parts.append(x)
-        fields.append(torch.cat(parts))
-    return Windows(*fields), lengths
 
 
 def _valid_mask(lengths: Sequence[int], t_max: int, device: torch.device) -> Tensor:
@@ -149,49 +91,6 @@ def prepare_array(array: PredictorArray, records: Sequence[TrajectoryRecord], wi
     if array.config.skip:
         cat = Windows(*(torch.cat([w[i][0] for w in windows]) for i in range(4)))  # (sum W, …)
         array.fit_skip(cat, ridge=ridge)
-
-
-def uses_dead_zone(array: PredictorArray) -> bool:
-    """Whether the array's members learn by the dead-zone rules (a DRNN/HCDRNN stack without biases)."""
-    return isinstance(array.member, DRNN) and not array.member.config.bias
-
-
-class Trainer:
-    """The optimizer and (HCDRNN members) the annealer of one array."""
-
-    def __init__(self, array: PredictorArray, cfg: TrainConfig) -> None:
-        self.array, self.cfg = array, cfg
-        self.epoch = 0  # epochs done before the current one (run_training sets it)
-        self.dead_zone = uses_dead_zone(array)
-        if self.dead_zone:
-            self.optimizer: torch.optim.Optimizer = DeadZone(
-                dead_zone_params(array.member), lr_out=cfg.lr_out, lr_in=cfg.lr_in, lr_ctx=cfg.lr_ctx,
-                lr_delta=cfg.lr_delta, delta_init=cfg.delta_init,
-            )
-        else:
-            params = [p for p in array.member.parameters() if p.requires_grad]
-            if not params:
-                raise ConfigError(f"member {array.config.member!r} has no trainable parameters")
-            self.optimizer = torch.optim.Adam(params, lr=cfg.lr)
-        self.annealer = (
-            ChaosAnnealer(array, mu_max=cfg.mu_max, mu_0=cfg.mu_0, t_a=cfg.t_a, eps=cfg.eps)
-            if isinstance(array.member, HCDRNN) else None
-        )
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"optimizer": self.optimizer.state_dict(), "annealer": None if self.annealer is None else self.annealer.state_dict()}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.optimizer.load_state_dict(state["optimizer"])
-        if self.annealer is not None:
-            if state["annealer"] is None:
-                raise ConfigError("checkpoint has no annealer state for an HCDRNN array")
-            self.annealer.load_state_dict(state["annealer"])
-
-
-def make_trainer(array: PredictorArray, cfg: TrainConfig) -> Trainer:
-    """The :class:`Trainer` (dead-zone + annealer, or Adam) that fits ``array``'s member type."""
-    return Trainer(array, cfg)
 
 
 def _network_mse(array: PredictorArray, pred: Tensor, target: Tensor) -> Tensor:

@@ -382,8 +382,8 @@ def run_trial(payload: dict[str, Any]) -> dict[str, Any]:
     writes ``metrics.json`` (the done marker) into its run directory last."""
     import torch
 
-    from hcdrnn.experiments.output import write_text
     from hcdrnn.models import build_model
+    from hcdrnn.output import write_text
     from hcdrnn.train.checkpoint import load_checkpoint
     from hcdrnn.train.config import write_config
     from hcdrnn.train.loop import run_training
@@ -472,7 +472,7 @@ def run_sweep(
         Failed trials are not raised: their rows say ``failed: <error>``.
     """
     from hcdrnn.data import load_dataset
-    from hcdrnn.experiments.output import write_table, write_text
+    from hcdrnn.output import write_table, write_text
     from hcdrnn.parallel import run_tasks
 
     spec = load_sweep(sweep_file)
