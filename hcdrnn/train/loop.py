@@ -41,6 +41,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -349,29 +350,50 @@ def _checkpoint(config: dict[str, Any], trainer: Trainer, epoch: int, metrics: d
     }
 
 
-def run_training(
-    config: dict[str, Any], dataset: Dataset, out_dir: str | Path, logdir: str | Path | None = None,
-    *, resume: dict[str, Any] | None = None, progress: bool = True,
-) -> dict[str, Any]:
-    """Train the array described by the resolved ``config`` on ``dataset``; returns the last metrics.
+@dataclass
+class _Run:
+    """What the epochs of one training run share: the set-up, and the selection state they update."""
 
-    Parameters
-    ----------
-    config
-        :func:`~hcdrnn.train.resolve_config` output (plain data).
-    out_dir
-        Run directory for ``last.pt`` and ``best.pt``.
-    logdir
-        TensorBoard directory (None: no TensorBoard).
-    resume
-        A loaded checkpoint (:func:`~hcdrnn.train.load_checkpoint`) to continue from exactly.
-    """
+    config: dict[str, Any]  # resolved, adjusted for the checkpoint resumed (:func:`_resumable_config`)
+    cfg: TrainConfig
+    trainer: Trainer
+    windows: tuple[list[Windows], list[Windows], list[Windows]]  # train, validation, test trajectories
+    fingerprint: str
+    out_dir: Path
+    resumed: bool
+    start: int = 0  # epochs done before this run
+    history: list[dict[str, Any]] = field(default_factory=list)
+    best: float = math.inf  # the selection score of best.pt
+    best_epoch: int = 0
+    best_test: float | None = None  # the test MSE of best.pt, reported only
+
+
+@dataclass
+class _Epoch:
+    """One epoch's outcome: its history entry, training stats and MSE tables, and what it selected."""
+
+    metrics: dict[str, Any]
+    stats: dict[str, Any]
+    tables: tuple[Tensor, Tensor | None, Tensor | None]  # train, validation, test MSE (H_p, n_out)
+    kept: list[Tensor]  # the predictions of the figure's test trajectory (when TensorBoard logs)
+    score: float
+    improved: bool
+
+
+def _resumable_config(config: dict[str, Any], resume: dict[str, Any] | None) -> dict[str, Any]:
+    """``config`` for continuing ``resume`` the way that checkpoint was trained."""
     if resume is not None and "streams" not in resume["config"].get("train", {}):
         # a checkpoint from before `streams` existed trained online: continue it the same way
         config = {**config, "train": {**config["train"], "streams": 1}}
     if resume is not None and "validation" not in resume["config"].get("train", {}):
         # a checkpoint from before the validation split fitted every training trajectory: keep doing so
         config = {**config, "train": {**config["train"], "validation": 0.0}}
+    return config
+
+
+def _set_up(config: dict[str, Any], dataset: Dataset, out_dir: str | Path, resume: dict[str, Any] | None) -> _Run:
+    """Check the config, build and prepare the array (or load ``resume``'s weights), cut the splits'
+    windows and make the trainer; from ``resume`` also its optimizer, annealer, RNG and selection state."""
     cfg = TrainConfig(**config["train"])
     device = torch.device(cfg.device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -395,105 +417,165 @@ def run_training(
     val_w = trajectory_windows(val_recs, array, device)
     test_w = trajectory_windows(test_recs, array, device)
     trainer = make_trainer(array, cfg)
-    start, history, best, best_epoch, best_test = 0, [], math.inf, 0, None
+    run = _Run(config, cfg, trainer, (train_w, val_w, test_w), fingerprint, Path(out_dir), resume is not None)
     if resume is not None:
         trainer.load_state_dict({"optimizer": resume["optimizer"], "annealer": resume["annealer"]})
-        start = int(resume["epoch"])
-        history = list(resume["metrics"].get("history", []))
+        run.start = int(resume["epoch"])
+        run.history = list(resume["metrics"].get("history", []))
         # a checkpoint from before the validation split selected on test: its best is not carried over
-        best = float(resume["metrics"].get("best_val_mse", math.inf))
-        best_epoch = int(resume["metrics"].get("best_epoch", 0))
-        best_test = resume["metrics"].get("best_test_mse") if "best_val_mse" in resume["metrics"] else None
+        run.best = float(resume["metrics"].get("best_val_mse", math.inf))
+        run.best_epoch = int(resume["metrics"].get("best_epoch", 0))
+        run.best_test = resume["metrics"].get("best_test_mse") if "best_val_mse" in resume["metrics"] else None
         _set_rng_states(resume["rng"])
+    return run
 
+
+def _save_initial_candidate(run: _Run) -> None:
+    """``best.pt`` (epoch 0) of the array as prepared (normalisation and skip term fitted, networks
+    untouched): training must beat it on validation to replace it. A non-finite MSE skips it (the
+    divergence guard then speaks at epoch 1, naming the cause)."""
+    cfg = run.cfg
+    tables, _ = evaluate_splits(run.trainer.array, run.windows, cfg.streams, compiled=cfg.compile)
+    if all(t is None or bool(torch.isfinite(t).all()) for t in tables):
+        run.best, run.best_test = _selection_score(*tables[:2]), None if tables[2] is None else float(tables[2].mean())
+        metrics = {"history": [], "best_val_mse": run.best, "best_epoch": 0, "best_test_mse": run.best_test,
+                   "epoch": 0, **_mse_metrics(*tables)}
+        save_checkpoint(run.out_dir / "best.pt", _checkpoint(run.config, run.trainer, 0, metrics, run.fingerprint))
+
+
+def _last_good(run: _Run, epoch: int) -> str:
+    """Which checkpoint a divergence in ``epoch`` (0-based) leaves as the last good one, for its message."""
+    if epoch > run.start:
+        return f"the last good checkpoint is {run.out_dir / 'last.pt'} (epoch {epoch}), left unchanged"
+    if run.resumed:
+        return "the resumed checkpoint is left unchanged"
+    initial = run.best_epoch == 0 and math.isfinite(run.best)
+    return "no checkpoint of a trained epoch was written" + (
+        f"; {run.out_dir / 'best.pt'} holds the array before training (epoch 0)" if initial else "")
+
+
+def _train_and_evaluate(run: _Run, epoch: int, keep_example: bool) -> _Epoch:
+    """Epoch ``epoch`` (0-based): train, guard, evaluate every split, guard, update the selection; the
+    epoch's metrics are appended to the history. ``keep_example``: keep the predictions of the first
+    test trajectory (for TensorBoard's figure)."""
+    cfg, trainer = run.cfg, run.trainer
+    train_w, val_w, test_w = run.windows
+    t0 = time.perf_counter()
+    order = list(range(len(train_w)))
+    if cfg.shuffle:
+        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)  # no global RNG: resume-exact
+        order = torch.randperm(len(train_w), generator=gen).tolist()
+    trainer.epoch = epoch
+    stats = train_epoch(trainer, train_w, order)
+    rate = stats["samples"] / max(time.perf_counter() - t0, 1e-9)
+    good = _last_good(run, epoch)
+    losses = {"the training loss": stats["loss"], "the mean |e| per network": stats["mean_abs_error"]}
+    check_divergence(trainer, epoch + 1, losses, cfg.max_abs_weight, good)
+    # one batched pass over every split; the figure's test trajectory comes back with it
+    keep = [(2, 0)] if keep_example and test_w else []
+    (train_mse, val_mse, test_mse), kept = evaluate_splits(
+        trainer.array, (train_w, val_w, test_w), cfg.streams, keep=keep, compiled=cfg.compile)
+    check_divergence(trainer, epoch + 1, {"the train MSE": train_mse, "the validation MSE": val_mse,
+                                          "the test MSE": test_mse}, cfg.max_abs_weight, good)
+    score = _selection_score(train_mse, val_mse)
+    improved = score < run.best
+    if improved:
+        run.best, run.best_epoch = score, epoch + 1
+        run.best_test = None if test_mse is None else float(test_mse.mean())
+    metrics = {
+        "epoch": epoch + 1,
+        "train_loss": stats["loss"],
+        **_mse_metrics(train_mse, val_mse, test_mse),
+        "a": stats["a"],
+        "samples_per_s": rate,
+        "epoch_seconds": time.perf_counter() - t0,  # training and evaluation of this epoch
+    }
+    run.history.append(metrics)
+    return _Epoch(metrics, stats, (train_mse, val_mse, test_mse), kept, score, improved)
+
+
+def _record_epoch(run: _Run, done: _Epoch, writer: Any) -> None:
+    """Log the epoch to TensorBoard (``writer``, or None) and flush it, then write ``best.pt`` (on a new
+    best) and ``last.pt``, in that order (the module docstring says why)."""
+    last, epoch = done.metrics, done.metrics["epoch"]
+    if writer is not None:
+        train_mse, val_mse, test_mse = done.tables
+        tables = {"train_mse_table": train_mse, "val_mse_table": val_mse, "test_mse_table": test_mse}
+        example = (run.windows[2][0], done.kept[0]) if done.kept else None
+        _log_epoch(writer, epoch, {**last, **tables}, run.trainer, done.stats["a"], example)
+    # best_test_mse: the test MSE of the selected (best validation) epoch, reported only
+    metrics = {"history": run.history, "best_val_mse": run.best, "best_epoch": run.best_epoch,
+               "best_test_mse": run.best_test}
+    ckpt = _checkpoint(run.config, run.trainer, epoch, {**metrics, **last}, run.fingerprint)
+    if writer is not None:
+        writer.flush()  # the events up to this epoch are on disk before the checkpoint says so
+    if done.improved:
+        save_checkpoint(run.out_dir / "best.pt", ckpt)
+    save_checkpoint(run.out_dir / "last.pt", ckpt)
+
+
+def _postfix(done: _Epoch) -> dict[str, str]:
+    """The progress bar's summary of an epoch."""
+    post = {"samples/s": f"{done.metrics['samples_per_s']:.0f}", "mse": f"{done.score:.3g}"}
+    if done.stats["a"] is not None:
+        post["a"] = f"{done.stats['a']:.3g}"
+    return post
+
+
+def _log_hparams(writer: Any, run: _Run, last: dict[str, Any]) -> None:
+    """The run's hyperparameters and final scores, for TensorBoard's HParams view."""
+    writer.add_hparams(
+        _scalar_hparams(run.config),
+        {"hparam/best_val_mse": run.best,
+         "hparam/best_test_mse": math.nan if run.best_test is None else run.best_test,
+         "hparam/train_mse": float(last.get("train_mse", math.nan))},
+        run_name=".",
+    )
+
+
+def run_training(
+    config: dict[str, Any], dataset: Dataset, out_dir: str | Path, logdir: str | Path | None = None,
+    *, resume: dict[str, Any] | None = None, progress: bool = True,
+) -> dict[str, Any]:
+    """Train the array described by the resolved ``config`` on ``dataset``; returns the last metrics.
+
+    Parameters
+    ----------
+    config
+        :func:`~hcdrnn.train.resolve_config` output (plain data).
+    out_dir
+        Run directory for ``last.pt`` and ``best.pt``.
+    logdir
+        TensorBoard directory (None: no TensorBoard).
+    resume
+        A loaded checkpoint (:func:`~hcdrnn.train.load_checkpoint`) to continue from exactly.
+    """
+    run = _set_up(_resumable_config(config, resume), dataset, out_dir, resume)
+    cfg = run.cfg
     if resume is None and cfg.select_initial:
-        # the array as prepared (normalisation and skip term fitted, networks untouched) is the first
-        # candidate for best.pt: training must beat it on validation to replace it
-        # (a non-finite MSE skips it; the divergence guard then speaks at epoch 1, naming the cause)
-        tables, _ = evaluate_splits(array, (train_w, val_w, test_w), cfg.streams, compiled=cfg.compile)
-        if all(t is None or bool(torch.isfinite(t).all()) for t in tables):
-            best, best_test = _selection_score(*tables[:2]), None if tables[2] is None else float(tables[2].mean())
-            metrics = {"history": [], "best_val_mse": best, "best_epoch": 0, "best_test_mse": best_test,
-                       "epoch": 0, **_mse_metrics(*tables)}
-            save_checkpoint(Path(out_dir) / "best.pt", _checkpoint(config, trainer, 0, metrics, fingerprint))
-    out_dir = Path(out_dir)
-    if out_dir.is_dir():
-        remove_stale_temps(out_dir)  # left by a crash inside save_checkpoint
+        _save_initial_candidate(run)
+    if run.out_dir.is_dir():
+        remove_stale_temps(run.out_dir)  # left by a crash inside save_checkpoint
     writer = None
     if logdir is not None:
         # steps run from 1; the purge hides events a killed run logged after its last checkpoint
         # (and, for a fresh start, those of an earlier run in the same logdir)
-        writer = open_summary_writer(logdir, purge_step=start + 1)
-    last: dict[str, Any] = history[-1] if history else {}
-    bar = tqdm(range(start, cfg.epochs), desc=config["model_name"], unit="epoch", disable=not progress,
-               initial=start, total=cfg.epochs)
+        writer = open_summary_writer(logdir, purge_step=run.start + 1)
+    last: dict[str, Any] = run.history[-1] if run.history else {}
+    bar = tqdm(range(run.start, cfg.epochs), desc=run.config["model_name"], unit="epoch", disable=not progress,
+               initial=run.start, total=cfg.epochs)
     try:
         for epoch in bar:
-            if cfg.patience and epoch - best_epoch >= cfg.patience:
+            if cfg.patience and epoch - run.best_epoch >= cfg.patience:
                 break  # early stopping: no new best validation MSE for `patience` epochs
-            t0 = time.perf_counter()
-            order = list(range(len(train_w)))
-            if cfg.shuffle:
-                gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)  # no global RNG: resume-exact
-                order = torch.randperm(len(train_w), generator=gen).tolist()
-            trainer.epoch = epoch
-            stats = train_epoch(trainer, train_w, order)
-            rate = stats["samples"] / max(time.perf_counter() - t0, 1e-9)
-            if epoch > start:
-                good = f"the last good checkpoint is {out_dir / 'last.pt'} (epoch {epoch}), left unchanged"
-            else:
-                good = "the resumed checkpoint is left unchanged" if resume is not None else (
-                    "no checkpoint of a trained epoch was written"
-                    + (f"; {out_dir / 'best.pt'} holds the array before training (epoch 0)" if best_epoch == 0
-                       and math.isfinite(best) else ""))
-            losses = {"the training loss": stats["loss"], "the mean |e| per network": stats["mean_abs_error"]}
-            check_divergence(trainer, epoch + 1, losses, cfg.max_abs_weight, good)
-            # one batched pass over every split; the figure's test trajectory comes back with it
-            keep = [(2, 0)] if writer is not None and test_w else []
-            (train_mse, val_mse, test_mse), kept = evaluate_splits(
-                array, (train_w, val_w, test_w), cfg.streams, keep=keep, compiled=cfg.compile)
-            check_divergence(trainer, epoch + 1, {"the train MSE": train_mse, "the validation MSE": val_mse,
-                                                  "the test MSE": test_mse}, cfg.max_abs_weight, good)
-            score = _selection_score(train_mse, val_mse)
-            improved = score < best
-            if improved:
-                best, best_epoch = score, epoch + 1
-                best_test = None if test_mse is None else float(test_mse.mean())
-            last = {
-                "epoch": epoch + 1,
-                "train_loss": stats["loss"],
-                **_mse_metrics(train_mse, val_mse, test_mse),
-                "a": stats["a"],
-                "samples_per_s": rate,
-                "epoch_seconds": time.perf_counter() - t0,  # training and evaluation of this epoch
-            }
-            history.append(last)
-            if writer is not None:
-                tables = {"train_mse_table": train_mse, "val_mse_table": val_mse, "test_mse_table": test_mse}
-                example = (test_w[0], kept[0]) if kept else None
-                _log_epoch(writer, epoch + 1, {**last, **tables}, trainer, stats["a"], example)
-            # best_test_mse: the test MSE of the selected (best validation) epoch, reported only
-            metrics = {"history": history, "best_val_mse": best, "best_epoch": best_epoch, "best_test_mse": best_test}
-            ckpt = _checkpoint(config, trainer, epoch + 1, {**metrics, **last}, fingerprint)
-            if writer is not None:
-                writer.flush()  # the events up to this epoch are on disk before the checkpoint says so
-            if improved:  # best first: see the module docstring
-                save_checkpoint(out_dir / "best.pt", ckpt)
-            save_checkpoint(out_dir / "last.pt", ckpt)
-            post = {"samples/s": f"{rate:.0f}", "mse": f"{score:.3g}"}
-            if stats["a"] is not None:
-                post["a"] = f"{stats['a']:.3g}"
-            bar.set_postfix(post)
+            done = _train_and_evaluate(run, epoch, keep_example=writer is not None)
+            last = done.metrics
+            _record_epoch(run, done, writer)
+            bar.set_postfix(_postfix(done))
         if writer is not None:
-            writer.add_hparams(
-                _scalar_hparams(config),
-                {"hparam/best_val_mse": best,
-                 "hparam/best_test_mse": math.nan if best_test is None else best_test,
-                 "hparam/train_mse": float(last.get("train_mse", math.nan))},
-                run_name=".",
-            )
+            _log_hparams(writer, run, last)
     finally:
         bar.close()
         if writer is not None:
             writer.close()
-    return {**last, "best_val_mse": best, "best_epoch": best_epoch, "best_test_mse": best_test}
+    return {**last, "best_val_mse": run.best, "best_epoch": run.best_epoch, "best_test_mse": run.best_test}
