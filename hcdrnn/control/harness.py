@@ -191,10 +191,163 @@ class ControllerBank:
         return torch.cat(forces), info
 
 
-def _rows_of(name: str, x: Any) -> int:
+def _rows_of(x: Any) -> int:
     if x is None:
         return 1
     return len(x) if isinstance(x, (PlantBatch, PulseBatch)) else int(x.shape[0])
+
+
+def _batched(x: torch.Tensor) -> torch.Tensor:
+    """A reference field as (B or 1, N, 6)."""
+    return x if x.ndim == 3 else x.unsqueeze(0)
+
+
+def _check_run(
+    plant: StewartParams | PlantBatch, reference: Trajectory, config: ClosedLoopConfig, batch: int,
+    stop_on_failure: bool, mask_failures: bool, row_disturbances: PulseBatch | Sequence[Sequence[Pulse]] | None,
+    noise: tuple[torch.Tensor | None, torch.Tensor | None] | None, steps: int | None,
+) -> tuple[int, int, PulseBatch | None, torch.Tensor | None, torch.Tensor | None]:
+    """Check :func:`run_closed_loop`'s arguments against each other; returns the batch size, the
+    number of samples, the per-row pulses as a :class:`PulseBatch` and the pose and rate noise."""
+    if abs(reference.dt - config.dt) > 1e-12:
+        raise ConfigError(f"reference sampled at {reference.dt} s but the loop runs at dt = {config.dt} s")
+    if stop_on_failure and mask_failures:
+        raise ConfigError("choose stop_on_failure (stop the whole run) or mask_failures (per row), not both")
+    if row_disturbances is not None and not isinstance(row_disturbances, PulseBatch):
+        row_disturbances = PulseBatch(row_disturbances)
+    pose_noise, rate_noise = (None, None) if noise is None else noise
+    per_row = {"plant": plant if isinstance(plant, PlantBatch) else None, "row_disturbances": row_disturbances,
+               "pose noise": pose_noise, "rate noise": rate_noise}
+    batch = max(batch, _batched(reference.pose).shape[0], *(_rows_of(v) for v in per_row.values()))
+    for name, value in per_row.items():
+        if value is not None and _rows_of(value) != batch:
+            raise ConfigError(f"{name} has {_rows_of(value)} rows but the batch has {batch}")
+    n = len(reference) if steps is None else int(steps)
+    if not 1 <= n <= len(reference):
+        raise ConfigError(f"steps must lie in 1..{len(reference)} (the reference's length), got {steps}")
+    for name, value in (("pose noise", pose_noise), ("rate noise", rate_noise)):
+        if value is not None and tuple(value.shape) != (batch, n, 6):
+            raise ConfigError(f"{name} must have shape ({batch}, {n}, 6), got {tuple(value.shape)}")
+    return batch, n, row_disturbances, pose_noise, rate_noise
+
+
+class _Loop:
+    """The state of one closed-loop run between samples, and the records it keeps.
+
+    :meth:`measure` gives the controller's measurement at sample ``k``; :meth:`act` calls the
+    controller, saturates and counts its forces and records the sample; :meth:`advance` integrates
+    the plant to ``k + 1`` and handles a workspace exit; :meth:`result` assembles the run."""
+
+    def __init__(
+        self, plant: StewartParams | PlantBatch, reference: Trajectory, config: ClosedLoopConfig, batch: int,
+        n: int, initial_pose: torch.Tensor | None, initial_rate: torch.Tensor | None, *, stop_on_failure: bool,
+        mask_failures: bool, row_disturbances: PulseBatch | None,
+        pose_noise: torch.Tensor | None, rate_noise: torch.Tensor | None,
+    ) -> None:
+        self.plant, self.reference, self.config, self.batch, self.n = plant, reference, config, batch, n
+        self.stop_on_failure, self.mask_failures = stop_on_failure, mask_failures
+        self.row_disturbances, self.pose_noise, self.rate_noise = row_disturbances, pose_noise, rate_noise
+        self.ref_pose = _batched(reference.pose)
+        self.q = (self.ref_pose[:, 0] if initial_pose is None else initial_pose).expand(batch, 6).clone()
+        ref_rate = _batched(reference.pose_dot)
+        self.qd = (ref_rate[:, 0] if initial_rate is None else initial_rate).expand(batch, 6).clone()
+        self.lo = plant.force_min if plant.force_min is not None else -float("inf")
+        self.hi = plant.force_max if plant.force_max is not None else float("inf")
+        self.gen = torch.Generator().manual_seed(config.seed)
+        dtype = self.q.dtype
+        fill = torch.full if mask_failures else lambda shape, _, dtype: torch.empty(shape, dtype=dtype)
+        self.out = {k: fill((batch, n, 6), math.nan, dtype=dtype) for k in ("pose", "pose_dot", "forces", "requested")}
+        self.last = torch.zeros(batch, 6, dtype=dtype)  # the forces applied over the last interval
+        self.infos: list[StepInfo] = []
+        self.violations, self.failure = 0, None
+        self.row_violations = torch.zeros(batch, dtype=torch.long)
+        self.active = torch.ones(batch, dtype=torch.bool)  # rows still integrated (mask_failures)
+        self.fail_step = torch.full((batch,), n, dtype=torch.long)
+        self.row_failures: list[str | None] = [None] * batch
+
+    def _noisy(self, x: torch.Tensor, std: float) -> torch.Tensor:
+        return x + std * torch.randn(x.shape, generator=self.gen, dtype=x.dtype) if std > 0 else x
+
+    def measure(self, k: int) -> Measurement:
+        """The measurement at sample ``k``: the state with the config's noise and the given noise."""
+        mq, mqd = self._noisy(self.q, self.config.noise_pose), self._noisy(self.qd, self.config.noise_rate)
+        if self.pose_noise is not None:
+            mq = mq + self.pose_noise[:, k].to(self.q.dtype)
+        if self.rate_noise is not None:
+            mqd = mqd + self.rate_noise[:, k].to(self.q.dtype)
+        return Measurement(k * self.config.dt, mq, mqd, self.last, self.active.clone() if self.mask_failures else None)
+
+    def act(self, k: int, controller: Controller, meas: Measurement) -> torch.Tensor:
+        """Step ``controller`` on ``meas``, saturate its forces into the bounds (counting the samples
+        outside them) and record sample ``k``; returns the forces applied over ``[t_k, t_k+1)``."""
+        start = time.perf_counter()
+        result = controller.step(meas, _reference_window(self.reference, k, controller.horizon, self.batch))
+        elapsed = time.perf_counter() - start
+        forces, info = result if isinstance(result, tuple) else (result, StepInfo())
+        info.solve_time = info.solve_time or elapsed
+        forces = forces.detach().to(self.q.dtype).expand(self.batch, 6)
+        outside = ~torch.isfinite(forces) | (forces < self.lo) | (forces > self.hi)
+        row_out = outside.sum(-1) * self.active
+        self.violations += int(row_out.sum())
+        self.row_violations += row_out
+        applied = torch.nan_to_num(forces, nan=max(self.lo, 0.0)).clamp(self.lo, self.hi)
+        out = self.out
+        out["pose"][:, k], out["pose_dot"][:, k] = self.q, self.qd
+        out["requested"][:, k], out["forces"][:, k] = forces, applied
+        self.infos.append(info)
+        if not bool(self.active.all()):
+            for key in out:
+                out[key][~self.active, k] = math.nan
+        return applied
+
+    def advance(self, k: int, applied: torch.Tensor) -> bool:
+        """Integrate the plant from sample ``k`` to ``k + 1`` under ``applied`` and the disturbances;
+        False when the run ends there (every row failed, or the plant failed with ``stop_on_failure``)."""
+        config, plant, q, qd = self.config, self.plant, self.q, self.qd
+        t = k * config.dt
+        dist = _disturbance(config.disturbances, t, self.batch, q.dtype)
+        if self.row_disturbances is not None:
+            rows = self.row_disturbances.at(t, q.dtype)
+            dist = rows if dist is None else (dist if rows is None else dist + rows)
+        if bool(self.active.all()):
+            q_new, qd_new = rk4_step(q, qd, applied, config.dt, plant, substeps=config.substeps, disturbance=dist)
+        else:  # integrate the live rows only (a frozen row keeps its last valid state)
+            idx = self.active.nonzero()[:, 0]
+            sub = plant.select(idx) if isinstance(plant, PlantBatch) else plant
+            q_new, qd_new = q.clone(), qd.clone()
+            q_new[idx], qd_new[idx] = rk4_step(q[idx], qd[idx], applied[idx], config.dt, sub,
+                                               substeps=config.substeps,
+                                               disturbance=None if dist is None else dist[idx])
+        if self.mask_failures:
+            idx = self.active.nonzero()[:, 0]
+            bad = failed_rows(q_new[idx], qd_new[idx], plant)
+            for j, reason in bad.items():
+                row = int(idx[j])
+                self.row_failures[row] = f"t = {(k + 1) * config.dt:.2f} s: {reason} (at step {k + 1})"
+                self.active[row] = False
+                self.fail_step[row] = k + 1
+                q_new[row], qd_new[row] = q[row], qd[row]  # frozen at its last valid state
+            self.q, self.qd = q_new, qd_new
+            return bool(self.active.any())
+        self.q, self.qd = q_new, qd_new
+        try:
+            check_state(q_new, qd_new, plant, k + 1)
+        except SimulationError as exc:
+            if not self.stop_on_failure:
+                raise
+            self.failure, self.n = f"t = {(k + 1) * config.dt:.2f} s: {exc}", k + 1
+            return False
+        return True
+
+    def result(self) -> ClosedLoopResult:
+        """The run so far: its first ``n`` samples."""
+        n, out = self.n, self.out
+        cut = lambda x: x[:, :n]  # noqa: E731
+        valid = torch.arange(n)[None, :] < self.fail_step[:, None]
+        return ClosedLoopResult(self.reference.t[:n], cut(out["pose"]), cut(out["pose_dot"]),
+                                cut(self.ref_pose.expand(self.batch, -1, -1)), cut(out["forces"]),
+                                cut(out["requested"]), self.violations, self.infos, self.failure,
+                                self.row_failures if self.mask_failures else [], valid, self.row_violations)
 
 
 def run_closed_loop(
@@ -240,110 +393,18 @@ def run_closed_loop(
     Row ``b`` of such a batch computes what a single run with ``plant.row(b)``, its pulses and its
     noise computes (to rounding).
     """
-    if abs(reference.dt - config.dt) > 1e-12:
-        raise ConfigError(f"reference sampled at {reference.dt} s but the loop runs at dt = {config.dt} s")
-    if stop_on_failure and mask_failures:
-        raise ConfigError("choose stop_on_failure (stop the whole run) or mask_failures (per row), not both")
-    if row_disturbances is not None and not isinstance(row_disturbances, PulseBatch):
-        row_disturbances = PulseBatch(row_disturbances)
-    pose_noise, rate_noise = (None, None) if noise is None else noise
-    ref_pose = reference.pose if reference.pose.ndim == 3 else reference.pose.unsqueeze(0)
-    per_row = {"plant": plant if isinstance(plant, PlantBatch) else None, "row_disturbances": row_disturbances,
-               "pose noise": pose_noise, "rate noise": rate_noise}
-    batch = max(batch, ref_pose.shape[0], *(_rows_of(k, v) for k, v in per_row.items()))
-    for name, value in per_row.items():
-        if value is not None and _rows_of(name, value) != batch:
-            raise ConfigError(f"{name} has {_rows_of(name, value)} rows but the batch has {batch}")
-    n = len(reference) if steps is None else int(steps)
-    if not 1 <= n <= len(reference):
-        raise ConfigError(f"steps must lie in 1..{len(reference)} (the reference's length), got {steps}")
-    for name, value in (("pose noise", pose_noise), ("rate noise", rate_noise)):
-        if value is not None and tuple(value.shape) != (batch, n, 6):
-            raise ConfigError(f"{name} must have shape ({batch}, {n}, 6), got {tuple(value.shape)}")
-    q = (ref_pose[:, 0] if initial_pose is None else initial_pose).expand(batch, 6).clone()
-    ref_rate = reference.pose_dot if reference.pose_dot.ndim == 3 else reference.pose_dot.unsqueeze(0)
-    qd = (ref_rate[:, 0] if initial_rate is None else initial_rate).expand(batch, 6).clone()
-    lo = plant.force_min if plant.force_min is not None else -float("inf")
-    hi = plant.force_max if plant.force_max is not None else float("inf")
-    gen = torch.Generator().manual_seed(config.seed)
-    fill = torch.full if mask_failures else lambda shape, _, dtype: torch.empty(shape, dtype=dtype)
-    out = {k: fill((batch, n, 6), math.nan, dtype=q.dtype) for k in ("pose", "pose_dot", "forces", "requested")}
-    last = torch.zeros(batch, 6, dtype=q.dtype)
-    infos, violations, failure = [], 0, None
-    row_violations = torch.zeros(batch, dtype=torch.long)
-    active = torch.ones(batch, dtype=torch.bool)  # rows still integrated (mask_failures)
-    fail_step = torch.full((batch,), n, dtype=torch.long)
-    row_failures: list[str | None] = [None] * batch
+    batch, n, row_disturbances, pose_noise, rate_noise = _check_run(
+        plant, reference, config, batch, stop_on_failure, mask_failures, row_disturbances, noise, steps)
+    loop = _Loop(plant, reference, config, batch, n, initial_pose, initial_rate, stop_on_failure=stop_on_failure,
+                 mask_failures=mask_failures, row_disturbances=row_disturbances, pose_noise=pose_noise,
+                 rate_noise=rate_noise)
     controller.reset(batch)
     for k in range(n):
-        t = k * config.dt
-        noisy = lambda x, s: x + s * torch.randn(x.shape, generator=gen, dtype=x.dtype) if s > 0 else x  # noqa: E731
-        mq, mqd = noisy(q, config.noise_pose), noisy(qd, config.noise_rate)
-        if pose_noise is not None:
-            mq = mq + pose_noise[:, k].to(q.dtype)
-        if rate_noise is not None:
-            mqd = mqd + rate_noise[:, k].to(q.dtype)
-        meas = Measurement(t, mq, mqd, last, active.clone() if mask_failures else None)
-        start = time.perf_counter()
-        result = controller.step(meas, _reference_window(reference, k, controller.horizon, batch))
-        elapsed = time.perf_counter() - start
-        forces, info = result if isinstance(result, tuple) else (result, StepInfo())
-        info.solve_time = info.solve_time or elapsed
-        forces = forces.detach().to(q.dtype).expand(batch, 6)
-        outside = ~torch.isfinite(forces) | (forces < lo) | (forces > hi)
-        row_out = outside.sum(-1) * active
-        violations += int(row_out.sum())
-        row_violations += row_out
-        applied = torch.nan_to_num(forces, nan=max(lo, 0.0)).clamp(lo, hi)
-        out["pose"][:, k], out["pose_dot"][:, k] = q, qd
-        out["requested"][:, k], out["forces"][:, k] = forces, applied
-        infos.append(info)
-        all_active = bool(active.all())
-        if not all_active:
-            for key in out:
-                out[key][~active, k] = math.nan
-        if k + 1 < n:
-            dist = _disturbance(config.disturbances, t, batch, q.dtype)
-            if row_disturbances is not None:
-                rows = row_disturbances.at(t, q.dtype)
-                dist = rows if dist is None else (dist if rows is None else dist + rows)
-            if all_active:
-                q_new, qd_new = rk4_step(q, qd, applied, config.dt, plant, substeps=config.substeps, disturbance=dist)
-            else:  # integrate the live rows only (a frozen row keeps its last valid state)
-                idx = active.nonzero()[:, 0]
-                sub = plant.select(idx) if isinstance(plant, PlantBatch) else plant
-                q_new, qd_new = q.clone(), qd.clone()
-                q_new[idx], qd_new[idx] = rk4_step(q[idx], qd[idx], applied[idx], config.dt, sub,
-                                                   substeps=config.substeps,
-                                                   disturbance=None if dist is None else dist[idx])
-            if mask_failures:
-                idx = active.nonzero()[:, 0]
-                bad = failed_rows(q_new[idx], qd_new[idx], plant)
-                for j, reason in bad.items():
-                    row = int(idx[j])
-                    row_failures[row] = f"t = {(k + 1) * config.dt:.2f} s: {reason} (at step {k + 1})"
-                    active[row] = False
-                    fail_step[row] = k + 1
-                    q_new[row], qd_new[row] = q[row], qd[row]  # frozen at its last valid state
-                q, qd = q_new, qd_new
-                if not bool(active.any()):
-                    break
-            else:
-                q, qd = q_new, qd_new
-                try:
-                    check_state(q, qd, plant, k + 1)
-                except SimulationError as exc:
-                    if not stop_on_failure:
-                        raise
-                    failure, n = f"t = {(k + 1) * config.dt:.2f} s: {exc}", k + 1
-                    break
-        last = applied
-    cut = lambda x: x[:, :n]  # noqa: E731
-    valid = torch.arange(n)[None, :] < fail_step[:, None]
-    return ClosedLoopResult(reference.t[:n], *(cut(out[k]) for k in ("pose", "pose_dot")),
-                            cut(ref_pose.expand(batch, -1, -1)), cut(out["forces"]), cut(out["requested"]),
-                            violations, infos, failure, row_failures if mask_failures else [], valid,
-                            row_violations)
+        applied = loop.act(k, controller, loop.measure(k))
+        if k + 1 < n and not loop.advance(k, applied):
+            break
+        loop.last = applied
+    return loop.result()
 
 
 def _disturbance(pulses: tuple[Pulse, ...], t: float, batch: int, dtype: torch.dtype) -> torch.Tensor | None:
