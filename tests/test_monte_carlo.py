@@ -172,8 +172,11 @@ def test_study_files_load(tmp_path):
     bad.write_text("[study\nscenarios = 3\n")
     with pytest.raises(ConfigError, match="bad.toml"):
         mc.load_study(bad)
-    with pytest.raises(ConfigError, match="cannot read"):
+    with pytest.raises(ConfigError, match="study file .*missing.toml' not found"):
         mc.load_study(tmp_path / "missing.toml")
+    (tmp_path / "extra.toml").write_text("[study]\nscenarios = 3\n[other]\n")
+    with pytest.raises(ConfigError, match=r"unknown config keys/sections \['other'\] in '.*extra.toml'"):
+        mc.load_study(tmp_path / "extra.toml")
 
 
 def test_draws_are_seeded_and_independent_of_n_and_chunking():

@@ -33,7 +33,6 @@ import math
 import os
 import re
 import struct
-import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,11 +43,12 @@ import numpy as np
 import pandas as pd
 
 from hcdrnn.errors import DatasetError
+from hcdrnn.fileio import atomic_write
 from hcdrnn.plant.params import StewartParams
+from hcdrnn.plant.trajectories import POSE_NAMES
 
 FORMAT_VERSION = 1
 SUPPORTED_VERSIONS = (1,)
-POSE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")
 FORCE_NAMES = ("F1", "F2", "F3", "F4", "F5", "F6")
 REQUIRED_FIELDS = ("t", "pose", "pose_dot", "pose_ddot", "forces", "pose_ref")
 ARRAY_FIELDS = REQUIRED_FIELDS[1:]  # the (N, 6) ones
@@ -459,24 +459,15 @@ def save_csv(ds: Dataset, path: str | os.PathLike) -> None:
 
 
 def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Write through a temporary file beside ``path`` and ``os.replace`` it; on failure remove it."""
+    """:func:`hcdrnn.fileio.atomic_write`, an ``OSError`` reported as a :class:`DatasetError` naming ``path``."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DatasetError(f"{path}: cannot create the directory {path.parent}: {exc}") from exc
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}.tmp")
     try:
-        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))  # honours the umask, unlike mkstemp
-        write(tmp)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            raise DatasetError(f"{path}: cannot write: {exc}") from exc
-        raise
+        atomic_write(path, write)
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot write: {exc}") from exc
 
 
 def _write_hdf5(ds: Dataset, tmp: Path) -> None:

@@ -1,4 +1,4 @@
-"""Monte-Carlo closed-loop study: every controller over N randomised scenarios (issue 6 §2).
+"""Monte-Carlo closed-loop study: every controller over N randomised scenarios.
 
     python evaluate.py --monte-carlo configs/monte_carlo/default.toml [--backend local|ray] ...
 
@@ -61,10 +61,10 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import tomllib
 import torch
 
 from hcdrnn.errors import ConfigError, HcdrnnError
+from hcdrnn.experiments import CONTROL_SUFFIX, REPORT_MARKERS
 
 __all__ = [
     "DEFAULT_RANGES",
@@ -82,12 +82,10 @@ __all__ = [
 
 PATHS = ("sinusoid", "two_frequency", "step")
 DT = 0.01  # the control models were trained at t_s = 0.01 s
-CONTROL_SUFFIX = "_hp10"  # as hcdrnn.experiments.run: the arrays trained for H_p = 10
 # controller name -> zoo model it needs (checkpoints/<model>_hp10/best.pt)
 ARRAY_MODELS = {"HCDRNN-NMPC": "hcdrnn", "HCDRNN-NMPC (paper solver)": "hcdrnn", "DRNN-NMPC": "drnn",
                 "MLP-NMPC": "mlp", "GRU-NMPC": "gru", "HCDRNN-NMPC (literal model)": "hcdrnn_paper"}
 NEEDS_DATASET = ("Linear MPC (ARX)", "Fuzzy NMPC (TS)")
-MARKERS = ("<!-- monte-carlo -->", "<!-- /monte-carlo -->")
 
 
 # ------------------------------------------------------------------------------------ study file
@@ -267,14 +265,9 @@ def parse_study(data: Mapping[str, Any], source: str = "<study>") -> Study:
 
 def load_study(path: str | os.PathLike) -> Study:
     """Read and validate a study TOML file (:class:`ConfigError` naming the file and the key)."""
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as exc:
-        raise ConfigError(f"cannot read study file {os.fspath(path)!r}: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"study file {os.fspath(path)!r} is not valid TOML: {exc}") from exc
-    return parse_study(data, os.fspath(path))
+    from hcdrnn.fileio import read_toml
+
+    return parse_study(read_toml(path, "study file", {"study": dict, "ranges": dict}), os.fspath(path))
 
 
 # ------------------------------------------------------------------------------------ scenarios
@@ -524,7 +517,7 @@ def report_section(res: StudyResult, table_md: str) -> str:
                                f"{r[k].low:g}–{r[k].high:g}{unit}" + (" (normal)" if r[k].distribution == "normal" else ""))
     duration = f"{st.duration:g} s" if st.duration is not None else "the whole path"
     lines = [
-        MARKERS[0],
+        REPORT_MARKERS[0],
         f"## Monte-Carlo study{': ' + st.title if st.title else ''}",
         "",
         f"`python evaluate.py --monte-carlo {st.source}`: {st.scenarios} scenarios (seed {st.seed}) per controller on "
@@ -545,7 +538,7 @@ def report_section(res: StudyResult, table_md: str) -> str:
     if res.errors:
         lines += ["", "Tasks that failed (their rows are absent): "
                   + "; ".join(f"{k}: {v}" for k, v in res.errors.items()) + "."]
-    lines.append(MARKERS[1])
+    lines.append(REPORT_MARKERS[1])
     return "\n".join(lines) + "\n"
 
 
@@ -554,9 +547,9 @@ def insert_section(report: Path, section: str) -> Path:
     from hcdrnn.experiments.output import write_text
 
     text = report.read_text(encoding="utf-8") if report.exists() else ""
-    begin, end = text.find(MARKERS[0]), text.find(MARKERS[1])
+    begin, end = text.find(REPORT_MARKERS[0]), text.find(REPORT_MARKERS[1])
     if begin >= 0 and end > begin:
-        new = text[:begin] + section.rstrip("\n") + text[end + len(MARKERS[1]):]
+        new = text[:begin] + section.rstrip("\n") + text[end + len(REPORT_MARKERS[1]):]
     elif text:
         new = text.rstrip("\n") + "\n\n" + section
     else:

@@ -143,10 +143,9 @@ class StewartParams:
         """Serialise to a JSON string; if ``path`` is given, also write it there atomically."""
         text = json.dumps(self.to_dict(), indent=indent)
         if path is not None:
-            tmp = f"{os.fspath(path)}.tmp{os.getpid()}"
-            with open(tmp, "w", encoding="utf-8") as fh:
-                fh.write(text + "\n")
-            os.replace(tmp, path)
+            from hcdrnn.fileio import write_text
+
+            write_text(path, text + "\n")
         return text
 
     @classmethod

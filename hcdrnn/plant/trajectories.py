@@ -24,6 +24,7 @@ import torch
 from hcdrnn.errors import ConfigError
 
 HOME_POSE = (0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+# the pose coordinates, in this order everywhere (R = Rz(yaw) Ry(pitch) Rx(roll))
 POSE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")
 
 

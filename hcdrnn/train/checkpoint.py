@@ -9,7 +9,6 @@ A checkpoint is a plain dict (never a pickled module), loaded with ``torch.load(
 from __future__ import annotations
 
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -19,6 +18,7 @@ from torch import nn
 
 from hcdrnn.data.dataset import FORCE_NAMES, POSE_NAMES
 from hcdrnn.errors import HcdrnnError, one_line
+from hcdrnn.fileio import atomic_write
 from hcdrnn.models import build_model
 
 __all__ = [
@@ -40,38 +40,10 @@ class CheckpointError(HcdrnnError, ValueError):
 
 
 def save_checkpoint(path: str | os.PathLike, ckpt: dict[str, Any]) -> None:
-    """Write ``ckpt`` to ``path`` atomically: a temp file in the same directory, written and
-    ``fsync``-ed, then ``os.replace``-d onto ``path`` and the directory ``fsync``-ed. A crash at any
-    moment (SIGKILL, power loss) leaves either the old file or the new one, never a torn one; at
-    worst a stale ``.NAME.*.tmp`` beside it (:func:`remove_stale_temps`)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(ckpt, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-
-
-def _fsync_dir(directory: Path) -> None:
-    """Make a rename in ``directory`` durable (POSIX; a no-op where directories cannot be opened)."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    """Write ``ckpt`` to ``path`` with :func:`hcdrnn.fileio.atomic_write`: a crash at any moment
+    (SIGKILL, power loss) leaves either the old file or the new one, never a torn one; at worst a
+    stale ``.NAME.*.tmp`` beside it (:func:`remove_stale_temps`)."""
+    atomic_write(path, lambda tmp: torch.save(ckpt, tmp))
 
 
 def remove_stale_temps(directory: str | os.PathLike, names: tuple[str, ...] = ("last.pt", "best.pt")) -> list[Path]:

@@ -12,12 +12,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 from hcdrnn.errors import ConfigError
+from hcdrnn.fileio import read_toml, write_text
 from hcdrnn.models import build_model, list_models
 from hcdrnn.models.registry import ModelConfig
 
@@ -107,24 +107,9 @@ SECTIONS = ("model", "train")
 def load_toml(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
     """Read a run config file; returns ``{"model": {...}, "train": {...}}`` (missing sections empty),
     plus ``"model_name"`` when the file names its model at the top level."""
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} not found") from None
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"cannot read config file {str(path)!r}: {exc}") from None
-    model_name = data.pop("model_name", None)
-    if model_name is not None and not isinstance(model_name, str):
-        raise ConfigError(f"model_name in {str(path)!r} must be a string, got {model_name!r}")
-    unknown = sorted(set(data) - set(SECTIONS))
-    if unknown:
-        raise ConfigError(f"unknown config keys/sections {unknown} in {str(path)!r}; valid sections: {list(SECTIONS)}")
-    for sec in SECTIONS:
-        if not isinstance(data.get(sec, {}), dict):
-            raise ConfigError(f"[{sec}] in {str(path)!r} must be a table")
+    data = read_toml(path, "config file", {"model_name": str, **dict.fromkeys(SECTIONS, dict)})
     out = {sec: dict(data.get(sec, {})) for sec in SECTIONS}
-    return out if model_name is None else {**out, "model_name": model_name}
+    return out if "model_name" not in data else {**out, "model_name": data["model_name"]}
 
 
 def resolve_config(
@@ -143,7 +128,8 @@ def resolve_config(
     """
     arrays = list_models(kind="array")
     if model_name not in arrays:
-        raise ConfigError(f"unknown model {model_name!r}; train.py trains the array models: {arrays}")
+        raise ConfigError(f"unknown model {model_name!r}; train.py trains the array models: {arrays} "
+                          f"(--model also takes a member network: {list_models(kind='network')})")
     file_cfg = file_cfg or {"model": {}, "train": {}}
     model = build_model(model_name, **file_cfg.get("model", {}))  # raises for unknown keys / bad values
     train_kw = {**file_cfg.get("train", {}), **{k: v for k, v in (cli_train or {}).items() if v is not None}}
@@ -159,8 +145,4 @@ def write_config(config: dict[str, Any], out_dir: str | os.PathLike) -> Path:
     """Write the resolved config as ``config.json`` into ``out_dir`` (created); returns the path."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / "config.json"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-    return path
+    return write_text(out / "config.json", json.dumps(config, indent=2, sort_keys=True) + "\n")

@@ -51,6 +51,7 @@ from hcdrnn.data import Dataset, TrajectoryRecord, split_validation
 from hcdrnn.errors import ConfigError, DivergenceError
 from hcdrnn.models import DRNN, HCDRNN, PredictorArray, Windows, build_model, make_windows
 from hcdrnn.optim import ChaosAnnealer, DeadZone, dead_zone_array_epoch, dead_zone_params
+from hcdrnn.plant.trajectories import POSE_NAMES
 from hcdrnn.train.checkpoint import FORMAT_VERSION, normalisation_of, remove_stale_temps, save_checkpoint
 from hcdrnn.train.config import TrainConfig
 from hcdrnn.train.events import open_summary_writer
@@ -397,7 +398,7 @@ def _prediction_figure(w: Windows, pred: Tensor):
         ax.plot(truth[:, 0, j], "k", lw=1.2, label="truth")
         ax.plot(pred[:, 0, j], "C0", lw=0.9, label="1 step")
         ax.plot(pred[:, -1, j], "C3", lw=0.9, ls="--", label=f"{pred.shape[1]} steps")
-        ax.set_title(("x", "y", "z", "roll", "pitch", "yaw")[j], fontsize=9)
+        ax.set_title(POSE_NAMES[j], fontsize=9)
     axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
     return fig

@@ -66,9 +66,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import tomllib
 
 from hcdrnn.errors import ConfigError, HcdrnnError
+from hcdrnn.fileio import read_toml
 from hcdrnn.models import list_models
 from hcdrnn.models.registry import get_model_config_class, get_model_defaults
 from hcdrnn.train.config import TrainConfig, load_toml, resolve_config
@@ -76,7 +76,7 @@ from hcdrnn.train.config import TrainConfig, load_toml, resolve_config
 __all__ = ["SWEEP_KEYS", "SweepSpec", "Trial", "expand_trials", "finished_row", "load_sweep", "run_sweep", "run_trial"]
 
 SWEEP_KEYS = ("method", "samples", "seed", "seeds", "parameters")
-TOP_KEYS = ("model_name", "base", "model", "train", "sweep")
+TOP_KEYS = {"model_name": str, "base": str, "model": dict, "train": dict, "sweep": dict}
 METHODS = ("grid", "random")
 DONE_FILE = "metrics.json"
 STATUS_DONE = "done"
@@ -107,16 +107,6 @@ class Trial:
 
 
 # ------------------------------------------------------------------------------------------ parsing
-def _read_toml(path: Path) -> dict[str, Any]:
-    try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"sweep file {str(path)!r} not found") from None
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"cannot read sweep file {str(path)!r}: {exc}") from None
-
-
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     """``base`` updated by ``over``, dict values (e.g. member_options) merged one level down."""
     out = dict(base)
@@ -125,9 +115,7 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _base_path(value: Any, sweep_path: Path) -> Path:
-    if not isinstance(value, str):
-        raise ConfigError(f"base in {str(sweep_path)!r} must be a path string, got {value!r}")
+def _base_path(value: str, sweep_path: Path) -> Path:
     p = Path(value)
     if not p.is_absolute() and not p.exists() and (sweep_path.parent / p).exists():
         p = sweep_path.parent / p  # relative to the current directory first, then to the sweep file
@@ -137,11 +125,8 @@ def _base_path(value: Any, sweep_path: Path) -> Path:
 def load_sweep(path: str | os.PathLike) -> SweepSpec:
     """Read and check a sweep file (see the module docstring); raises :class:`ConfigError`."""
     path = Path(path)
-    data = _read_toml(path)
+    data = read_toml(path, "sweep file", TOP_KEYS)
     where = f"in {str(path)!r}"
-    unknown = sorted(set(data) - set(TOP_KEYS))
-    if unknown:
-        raise ConfigError(f"unknown keys/sections {unknown} {where}; valid: {list(TOP_KEYS)}")
     base: dict[str, Any] = {"model": {}, "train": {}}
     model_name = None
     if "base" in data:
@@ -149,8 +134,6 @@ def load_sweep(path: str | os.PathLike) -> SweepSpec:
         model_name = base_cfg.pop("model_name", None)
         base = base_cfg
     for sec in ("model", "train"):
-        if not isinstance(data.get(sec, {}), dict):
-            raise ConfigError(f"[{sec}] {where} must be a table")
         base[sec] = _merge(base[sec], data.get(sec, {}))
     model_name = data.get("model_name", model_name)
     if not isinstance(model_name, str):
