@@ -173,7 +173,7 @@ def env(tmp_path_factory) -> Path:
     for name, text in {
         "syntax": "[train\n", "section": "[other]\nx = 1\n", "train_key": "[train]\nbogus = 1\n",
         "model_key": "[model]\nno_such = 1\n", "type": '[train]\nepochs = "x"\n', "range": "[train]\nepochs = -1\n",
-        "model_range": "[model]\nhp = 0\n", "model_name": "model_name = 3\n",
+        "model_range": "[model]\nhp = 0\n", "model_name": "model_name = 3\n", "epochs_zero": "[train]\nepochs = 0\n",
     }.items():
         (d / f"{name}.toml").write_text(text)
 
@@ -200,6 +200,8 @@ def env(tmp_path_factory) -> Path:
     _variant(ckpt, d / "rng.pt", rng={"torch": torch.zeros(3, dtype=torch.uint8)})
     _variant(ckpt, d / "n_outputs.pt", config={**ckpt["config"], "model": {**ckpt["config"]["model"], "n_outputs": 3}})
     _zoo(d, "zoo_ok", ckpt_file)
+    (d / "zoo_drnn" / "drnn").mkdir(parents=True)
+    shutil.copy(ckpt_file, d / "zoo_drnn" / "drnn" / "best.pt")
     _zoo(d, "zoo_truncated", d / "truncated.pt")
     _zoo(d, "zoo_v2", d / "v2.pt")
     _zoo(d, "zoo_norm", d / "norm.pt")
@@ -215,6 +217,9 @@ class Case:
     lib: Callable[[Path], Any] | None = None  # the library call behind it: raises `exc` with the same message
     exc: type[HcdrnnError] = HcdrnnError
     options: dict = field(default_factory=dict)
+
+
+NO_EPOCHS = "--epochs (or [train] epochs) must be >= 1: 0 epochs train nothing"
 
 
 def T(*argv: str) -> list[str]:
@@ -310,6 +315,10 @@ CASES: dict[str, Case] = {
                                  ["argument --seed: invalid int value: '1.5'"]),
     "generate_bad_extension": Case("data", ["generate", "--out", "{d}/g.txt", "--quiet"],
                                    ["g.txt: --out needs a file name ending in .h5 or .hdf5 or .csv"]),
+    "generate_out_parent_is_a_file": Case("data", ["generate", "--out", "{d}/tiny.h5/g.h5", "--quiet"],
+                                          ["--out '{d}/tiny.h5/g.h5': cannot create '{d}/tiny.h5': '{d}/tiny.h5' is not a directory"]),
+    "generate_csv_parent_is_a_file": Case("data", ["generate", "--out", "{d}/g.h5", "--csv", "{d}/tiny.csv/g.csv", "--quiet"],
+                                          ["--csv '{d}/tiny.csv/g.csv': cannot create '{d}/tiny.csv': '{d}/tiny.csv' is not a directory"]),
     "generate_plant_missing": Case("data", ["generate", "--out", "{d}/g.h5", "--plant", "{d}/none.json", "--quiet"],
                                    ["cannot read plant file '{d}/none.json': No such file or directory"]),
     "generate_plant_syntax": Case("data", ["generate", "--out", "{d}/g.h5", "--plant", "{d}/plant_syntax.json", "--quiet"],
@@ -329,8 +338,8 @@ CASES: dict[str, Case] = {
     # ------------------------------------------------------------ train.py: model and run config
     "train_unknown_model": Case("train", T("--model", "no_such"),
                                 [("unknown model 'no_such'; train.py trains the array models: ['predictor_array', "
-                                  "'predictor_array_paper']")], lambda d: resolve_config("no_such"), ConfigError),
-    "train_no_model": Case("train", T(), ["--model (or model_name in --config) is required; one of ['predictor_array'"]),
+                                  "'predictor_array_paper'] (--model also takes a member network: ['drnn', ")], lambda d: resolve_config("no_such"), ConfigError),
+    "train_no_model": Case("train", T(), ["--model (or model_name in --config) is required; one of ['predictor_array', 'predictor_array_paper', 'drnn'"]),
     "config_missing": Case("train", T("--model", "predictor_array", "--config", "{d}/none.toml"),
                            ["config file '{d}/none.toml' not found"], lambda d: load_toml(d / "none.toml"), ConfigError),
     "config_unreadable": Case("train", T("--model", "predictor_array", "--config", "{d}/a_directory"),
@@ -340,7 +349,7 @@ CASES: dict[str, Case] = {
                           ["cannot read config file '{d}/syntax.toml': Expected ']'"],
                           lambda d: load_toml(d / "syntax.toml"), ConfigError),
     "config_unknown_section": Case("train", T("--model", "predictor_array", "--config", "{d}/section.toml"),
-                                   ["unknown config keys/sections ['other'] in '{d}/section.toml'; valid sections"],
+                                   ["unknown config keys/sections ['other'] in '{d}/section.toml'; valid: ['model_name', 'model', 'train']"],
                                    lambda d: load_toml(d / "section.toml"), ConfigError),
     "config_unknown_train_key": Case("train", T("--model", "predictor_array", "--config", "{d}/train_key.toml"),
                                      ["unknown config keys ['bogus'] in [train]; valid keys: ['anneal_epochs', 'chunk'"],
@@ -362,6 +371,12 @@ CASES: dict[str, Case] = {
                                 ["TrainConfig.epochs must be >= 0, got -3"]),
     "cli_epochs_not_an_int": Case("train", T("--model", "predictor_array", "--epochs", "many"),
                                   ["argument --epochs: invalid int value: 'many'"]),
+    "train_epochs_zero": Case("train", T("--model", "predictor_array", "--epochs", "0"), [NO_EPOCHS]),
+    "config_epochs_zero": Case("train", T("--model", "predictor_array", "--config", "{d}/epochs_zero.toml"), [NO_EPOCHS]),
+    "train_out_is_a_file": Case("train", T("--model", "predictor_array", "--out", "{d}/tiny.h5"),
+                                ["--out '{d}/tiny.h5': is a file, not a directory"]),
+    "train_logdir_parent_is_a_file": Case("train", T("--model", "predictor_array", "--logdir", "{d}/tiny.h5/tb"),
+                                          ["--logdir '{d}/tiny.h5/tb': cannot create '{d}/tiny.h5/tb': '{d}/tiny.h5' is not a directory"]),
     "train_data_missing": Case("train", T("--model", "predictor_array", "--data", "{d}/none.csv"), ["{d}/none.csv: no such file"]),
     # ------------------------------------------------------------ checkpoints (train.py --resume, evaluate.py)
     "checkpoint_missing": Case("train", T("--resume", "{d}/none.pt"), ["checkpoint '{d}/none.pt' not found"],
@@ -430,6 +445,17 @@ CASES: dict[str, Case] = {
         lambda d: load_dataset(d / "tiny.h5").trajectories["paper_sinusoid"], DatasetError),
     "evaluate_unknown_stage": Case("evaluate", E("--checkpoints", "{d}/zoo_ok", "--only", "bogus"),
                                    ["unknown --only name(s) ['bogus']; choose from ['table1'"]),
+    "evaluate_no_usable_checkpoint": Case("evaluate", E("--checkpoints", "{d}/a_directory"),
+                                          ["--checkpoints '{d}/a_directory': no checkpoint of the model zoo (looked for "
+                                           "<name>/best.pt, name in ['hcdrnn',", "the stages ['table1',"]),
+    "evaluate_stages_lack_their_checkpoint": Case("evaluate", E("--checkpoints", "{d}/zoo_drnn", "--only", "fig5"),
+                                                  ["--checkpoints '{d}/zoo_drnn': nothing to evaluate: the stages ['fig5'] "
+                                                   "need one of ['hcdrnn'], found only ['drnn']"]),
+    "evaluate_controller_lacks_its_checkpoint": Case(
+        "evaluate", E("--checkpoints", "{d}/zoo_ok", "--only", "sinusoid", "--controllers", "DRNN-NMPC"),
+        ["--controllers 'DRNN-NMPC' needs the checkpoint '{d}/zoo_ok/drnn_hp10/best.pt', which is missing"]),
+    "evaluate_out_is_a_file": Case("evaluate", E("--checkpoints", "{d}/zoo_ok", "--out", "{d}/tiny.h5"),
+                                   ["--out '{d}/tiny.h5': is a file, not a directory"]),
     # ------------------------------------------------------------ bench scripts
     "bench_plant_threads_zero": Case("bench_plant", ["--threads", "0"], ["argument --threads: must be a positive int, got '0'"]),
     "bench_plant_dt_zero": Case("bench_plant", ["--dt", "0"], ["argument --dt: must be a positive float, got '0'"]),

@@ -151,3 +151,25 @@ def test_figure5_traces_the_whole_run_and_marks_the_selected_epoch():
     stars = [list(ln.get_ydata()) for ln in mse.get_lines() if ln.get_marker() == "*"]
     assert sorted(v for (v,) in stars) == [0.5, 1.0, 2.0]
     assert [list(ln.get_xdata()) for ln in chaos.get_lines() if ln.get_marker() == "o"] == [[1, 2, 3]]
+
+
+def test_report_setup_text_reads_the_nmpc_bounds_from_the_code(monkeypatch):
+    import dataclasses
+
+    from hcdrnn.control.nmpc import NMPCProblem
+    from hcdrnn.experiments import run
+
+    assert "Forces in [0, 16] N, |Δu| ≤ 2 N per sample, errors weighed in 0.1 mm (y_scale = 1e-4)." in run._setup()
+    assert "eq. (19) with K = 1, η = 0.01." in run._setup()
+
+    @dataclasses.dataclass
+    class Other(NMPCProblem):
+        u_min: float = 1.0
+        u_max: float = 12.0
+        du_max: float = 0.5
+        y_scale: float = 1e-3
+        eta: float = 0.05
+
+    monkeypatch.setattr(run, "NMPCProblem", Other)
+    assert "Forces in [1, 12] N, |Δu| ≤ 0.5 N per sample, errors weighed in 1 mm (y_scale = 1e-3)." in run._setup()
+    assert "η = 0.05." in run._setup()

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from hcdrnn.errors import ArgumentParser, ConfigError, DatasetError, HcdrnnError, report
+from hcdrnn.fileio import check_output_file
 
 
 def get_args_parser() -> argparse.ArgumentParser:
@@ -34,12 +35,14 @@ def generate(args: argparse.Namespace) -> None:
     from hcdrnn.data.generate import GeneratorConfig, generate_dataset
     from hcdrnn.plant.params import StewartParams, default_params
 
-    # Check the output names before the minutes of simulation, not after.
+    # Check the output names and that they can be written before the minutes of simulation, not after.
     for path, suffixes, option in ((args.out, HDF5_SUFFIXES + CSV_SUFFIXES, "--out"), (args.csv, CSV_SUFFIXES, "--csv")):
         if path is not None and path.suffix.lower() not in suffixes:
             raise DatasetError(f"{path}: {option} needs a file name ending in {' or '.join(suffixes)}")
         if path is not None and path.is_dir():
             raise DatasetError(f"{path}: {option} is a directory, not a file name")
+        if path is not None:
+            check_output_file(path, option)
     try:
         params = StewartParams.from_json(args.plant) if args.plant else default_params()
     except ConfigError as exc:  # name the file (from_json names it only when it cannot read it)

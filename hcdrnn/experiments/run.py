@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,9 +11,10 @@ import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
+from hcdrnn.control.nmpc import NMPCProblem
 from hcdrnn.data.dataset import load_dataset
 from hcdrnn.errors import ConfigError
-from hcdrnn.experiments import figures, paper, prediction, tracking
+from hcdrnn.experiments import CONTROL_SUFFIX, REPORT_MARKERS, figures, paper, prediction, tracking
 from hcdrnn.experiments.output import save_figure, write_table, write_text
 from hcdrnn.parallel import run_tasks
 from hcdrnn.plant.params import default_params
@@ -21,8 +23,6 @@ PREDICTION_STAGES = ("table1", "table2", "table5", "fig5")
 CLOSED_LOOP = {**tracking.EXPERIMENTS, **tracking.ABLATIONS}  # stage name -> Experiment
 STAGES = PREDICTION_STAGES + tuple(CLOSED_LOOP)
 DEFAULT_STAGES = PREDICTION_STAGES + tuple(tracking.EXPERIMENTS)  # the ablations are opt-in
-# Control models: the arrays trained for H_p = 10 (checkpoints/<name>_hp10), see REPORT.md.
-CONTROL_SUFFIX = "_hp10"
 # Controllers drawn in the path and force figures (all are in the tables).
 FIGURE_CONTROLLERS = ("HCDRNN-NMPC", "DRNN-NMPC", "Linear MPC (ARX)", "Oracle NMPC (true plant)", "PID", "Sliding mode")
 
@@ -48,9 +48,43 @@ class EvalOptions:
         return tuple(s for s in STAGES if s in (self.only or DEFAULT_STAGES))
 
 
+# Zoo members each prediction stage reads (any one of them is enough for the stage to write something).
+STAGE_MODELS = {"table1": tuple(prediction.TABLE1_SIZES), "table2": tuple(prediction.ZOO),
+                "table5": tuple(prediction.ZOO), "fig5": ("hcdrnn",)}
+CONTROL_MODELS = ("hcdrnn", "drnn", "mlp", "gru")  # the learned-model NMPCs' arrays: <name>{CONTROL_SUFFIX}
+
+
+def check_checkpoints(opts: EvalOptions) -> None:
+    """Raise :class:`ConfigError`, before any work, when the run cannot write what it was asked for:
+    ``opts.checkpoints`` is not a directory, holds no checkpoint of the zoo while a selected stage
+    reads checkpoints, a selected controller's checkpoint is missing, or no selected stage has
+    what it needs. Checks that ``CHECKPOINTS/<name>/best.pt`` exist; loading them checks them."""
+    from hcdrnn.experiments.monte_carlo import ARRAY_MODELS
+
+    stages, where = opts.stages(), f"--checkpoints {str(opts.checkpoints)!r}"
+    if not opts.checkpoints.is_dir():
+        raise ConfigError(f"{where}: no such directory")
+    names = list(prediction.ZOO) + [n + CONTROL_SUFFIX for n in CONTROL_MODELS]
+    found = {n for n in names if (opts.checkpoints / n / "best.pt").is_file()}
+    learned = [c for c in opts.controllers if c in ARRAY_MODELS]
+    for c in learned:
+        path = opts.checkpoints / (ARRAY_MODELS[c] + CONTROL_SUFFIX) / "best.pt"
+        if ARRAY_MODELS[c] in CONTROL_MODELS and not path.is_file():
+            raise ConfigError(f"--controllers {c!r} needs the checkpoint {str(path)!r}, which is missing")
+    reads = [s for s in stages if s in PREDICTION_STAGES or not opts.controllers or learned]
+    if reads and not found:
+        raise ConfigError(f"{where}: no checkpoint of the model zoo (looked for <name>/best.pt, name in {names}); "
+                          f"the stages {reads} read them")
+    usable = [s for s in stages if s not in PREDICTION_STAGES or found & set(STAGE_MODELS[s])]
+    if not usable:
+        raise ConfigError(f"{where}: nothing to evaluate: the stages {list(stages)} need one of "
+                          f"{sorted({m for s in stages for m in STAGE_MODELS[s]})}, found only {sorted(found)}")
+
+
 def run_evaluation(opts: EvalOptions) -> Path:
     """Run the selected stages; write ``results/`` and return the path of ``REPORT.md``."""
     stages = opts.stages()
+    check_checkpoints(opts)
     dataset = load_dataset(opts.data)
     zoo, missing = prediction.load_zoo(opts.checkpoints)
     sections: list[str] = []
@@ -71,7 +105,7 @@ def run_evaluation(opts: EvalOptions) -> Path:
 
 def _kept_monte_carlo(report: Path) -> str:
     """The Monte-Carlo section of an existing REPORT.md (``evaluate.py --monte-carlo``), kept on a rerun."""
-    begin, end = "<!-- monte-carlo -->", "<!-- /monte-carlo -->"
+    begin, end = REPORT_MARKERS
     text = report.read_text() if report.exists() else ""
     i, j = text.find(begin), text.find(end)
     return "\n\n" + text[i : j + len(end)] + "\n" if 0 <= i < j else ""
@@ -208,6 +242,8 @@ def _tracking_outputs(runs: list[tracking.Run], out: Path) -> str:
 
 def _setup() -> str:
     """How the closed-loop runs were set up (from the code's own constants, so it cannot drift)."""
+    nmpc = {f.name: f.default for f in dataclasses.fields(NMPCProblem)}  # the experiments keep these defaults
+    paper_k = NMPCProblem(None, solver="paper").iterations  # K when not given
     return "\n".join([
         "How these runs were set up (judgement calls, all configurable; docs/results.md gives the evidence):",
         "",
@@ -224,12 +260,13 @@ def _setup() -> str:
         "- Offset-free disturbance estimate of the NMPCs: "
         + (f"on, κ = {tracking.DISTURBANCE_GAIN}." if tracking.DISTURBANCE_GAIN > 0 else "off."),
         f"- Gauss–Newton NMPCs run {tracking.NMPC_ITERATIONS} iteration per sample from the shifted previous plan "
-        "(the real-time iteration); the paper solver is eq. (19) with K = 1, η = 0.01.",
+        f"(the real-time iteration); the paper solver is eq. (19) with K = {paper_k}, η = {nmpc['eta']:g}.",
         "- Every NMPC tracks the paths as given, the raw steps of (29) included. Ablation `step_smoothed` "
         "(`python evaluate.py --only step_smoothed`): the NMPCs track the reference trajectory "
         f"r(t+k) = w(t+k) − α^k (w(t) − y(t)), α = {tracking.STEP_REFERENCE_SMOOTHING}, errors still against the raw steps.",
         "- All six forces are driven; the paper's link-1-only variant is the ablation `sinusoid_link1`.",
-        "- Forces in [0, 16] N, |Δu| ≤ 2 N per sample, errors weighed in 0.1 mm (y_scale = 1e-4).",
+        f"- Forces in [{nmpc['u_min']:g}, {nmpc['u_max']:g}] N, |Δu| ≤ {nmpc['du_max']:g} N per sample, errors weighed "
+        f"in {nmpc['y_scale'] * 1e3:g} mm (y_scale = {nmpc['y_scale']:.0e})".replace("e-0", "e-") + ".",
     ]) + "\n"
 
 
