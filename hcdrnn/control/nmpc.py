@@ -16,7 +16,8 @@ Beyond ``H_u`` the held input adds no Δu. The last term is the soft output boun
 says, the scheme cannot enforce it; predicted violations are also counted.
 
 **Why scaled units [J].** In SI units a 1 mm error costs 1e−6 while a 1 N force step costs 1, so
-``ρ₂`` would swamp the tracking term; errors are weighed in mm (``y_scale = 1e−3``) and forces in N.
+``ρ₂`` would swamp the tracking term; errors are weighed in 0.1 mm (the default ``y_scale = 1e−4``) and
+forces in N.
 
 **Jacobian** ``∂Ŷ/∂U`` ``(B, H_p·6, H_u·6)``. The solvers take ``Ŷ`` and ``∂Ŷ/∂U`` (and the line
 search's predictions) from :meth:`NMPCProblem.linearise`: by default (``fast=True``) the predictor's

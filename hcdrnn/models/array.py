@@ -134,7 +134,7 @@ class PredictorArrayConfig(ModelConfig):
     extrapolation: Literal["hold", "velocity", "acceleration"] = "velocity"
     skip: bool = True  # add an affine (ARX) term w_skip · X + b_skip per network [J]
     # how poses and forces are scaled before the networks see them: per-column mean and standard
-    # deviation ("zscore"), or min-max onto [-1, 1] over the training data ("minmax", the issue's wording) [J]
+    # deviation ("zscore"), or min-max onto [-1, 1] over the training data ("minmax") [J]
     normalisation: Literal["zscore", "minmax"] = "zscore"
     # the member networks' output weights (and output bias) at construction: "zero" starts the array
     # exactly at its skip term (the ARX; without skip, at the extrapolation), so the networks only add
