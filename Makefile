@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 
 ZOO := hcdrnn drnn hcdrnn_paper mlp gru hcdrnn_n27 hcdrnn_n43 hcdrnn_hp10 drnn_hp10 mlp_hp10 gru_hp10
 
-.PHONY: setup demo test bench checkpoints clean
+.PHONY: setup demo test test-fast bench checkpoints clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,13 +19,18 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 # The main job: generate the default dataset (deterministic, seed 0), then evaluate the shipped
-# checkpoints on it: the paper's prediction Tables 1, 2, 5 and Figure 5 in results/.
+# checkpoints on it: the paper's prediction Tables 1, 2, 5 and Figure 5, then every controller on the
+# closed-loop experiments (Tables 3, 4, 6, Figures 6-13), all in results/ and results/REPORT.md.
 demo: data/stewart.h5
 	$(BIN)/python -m hcdrnn.data info data/stewart.h5
 	$(BIN)/python evaluate.py --checkpoints checkpoints --data data/stewart.h5 --out results
 
+# The whole suite (what CI runs); test-fast leaves out the tests marked slow.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
 
 # The CPU kernels the dataset is computed with are pinned (ATen's vector code, MKL's code path): by
 # default both follow the instruction set of the machine, and an AVX-512 machine generates a dataset
