@@ -43,7 +43,11 @@ def save_checkpoint(path: str | os.PathLike, ckpt: dict[str, Any]) -> None:
     """Write ``ckpt`` to ``path`` with :func:`hcdrnn.fileio.atomic_write`: a crash at any moment
     (SIGKILL, power loss) leaves either the old file or the new one, never a torn one; at worst a
     stale ``.NAME.*.tmp`` beside it (:func:`remove_stale_temps`)."""
-    atomic_write(path, lambda tmp: torch.save(ckpt, tmp))
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # torch.save on an open file, as the crash tests' hooks expect
+            torch.save(ckpt, f)
+
+    atomic_write(path, write)
 
 
 def remove_stale_temps(directory: str | os.PathLike, names: tuple[str, ...] = ("last.pt", "best.pt")) -> list[Path]:
