@@ -51,6 +51,7 @@ def check_forces(result, params) -> None:
 
 # ------------------------------------------------------------------------------- closed loop
 @pytest.mark.parametrize("name", CONTROLLERS)
+@pytest.mark.slow
 def test_set_point_from_2cm_off_home(name, params):
     """Start 2 cm off home (two directions, one batch), hold home for 3 s: final error < 1 mm."""
     offsets = torch.tensor([[0.02, -0.02, 0.02, 0, 0, 0], [-0.02, 0.0, -0.02, 0, 0, 0]], dtype=torch.float64)
@@ -70,6 +71,7 @@ SINUSOID_IAE_BOUND = {"pid": (2e-3, 2e-2), "smc": (5e-4, 5e-4), "computed_torque
 
 
 @pytest.mark.parametrize("name", CONTROLLERS)
+@pytest.mark.slow
 def test_tracks_paper_sinusoid(name, params):
     result = run_closed_loop(params, CONTROLLERS[name](params), paper_sinusoid(), ClosedLoopConfig())
     check_forces(result, params)

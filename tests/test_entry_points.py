@@ -105,6 +105,7 @@ def test_closed_loop_stages_of_model_free_controllers_need_no_checkpoint(tmp_pat
     check_checkpoints(EvalOptions(tmp_path / "zoo", only=("sinusoid",), controllers=("PID", "Sliding mode")))
 
 
+@pytest.mark.slow
 def test_scripts_exit_2_in_real_processes(tmp_path):
     """From the repository root, side by side: exit status 2, one stderr line, nothing written."""
     (tmp_path / "file").write_text("")
@@ -131,6 +132,7 @@ def _config(run: Path) -> dict:
     return json.loads((run / "config.json").read_text())
 
 
+@pytest.mark.slow
 def test_model_by_member_name_is_the_predictor_array_of_that_member(tiny, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # the default --out and --logdir are relative
     assert train_cli.main(["--data", str(tiny), "--model", "drnn", "--epochs", "1", "--no-progress"]) == 0

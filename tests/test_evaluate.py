@@ -27,6 +27,7 @@ def workspace(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_prediction_tables_and_figure_from_checkpoints(workspace):
     out = workspace / "results"
     args = ["--checkpoints", str(workspace / "ckpt"), "--data", str(workspace / "data.h5"), "--out", str(out),
@@ -49,6 +50,7 @@ def test_prediction_tables_and_figure_from_checkpoints(workspace):
     assert "Table 1" in report and "Table 5" in report and "fig5_training.png" in report
 
 
+@pytest.mark.slow
 def test_closed_loop_stage_writes_tables_and_figures(workspace):
     out = workspace / "results_cl"
     args = ["--checkpoints", str(workspace / "ckpt"), "--data", str(workspace / "data.h5"), "--out", str(out),
@@ -67,6 +69,7 @@ def test_closed_loop_stage_writes_tables_and_figures(workspace):
 
 @pytest.mark.parametrize("extra, message", [(["--only", "bogus"], "unknown --only"),
                                             (["--controllers", "bogus", "--only", "sinusoid"], "unknown controller")])
+@pytest.mark.slow
 def test_bad_names_exit_2(workspace, capsys, extra, message):
     args = ["--checkpoints", str(workspace / "ckpt"), "--data", str(workspace / "data.h5"),
             "--out", str(workspace / "bad"), "--no-progress", *extra]
@@ -116,6 +119,7 @@ def test_effort_table_is_the_mean_force_step_sum():
     assert table.loc["alternating", "sinusoid"] == pytest.approx(6 * 0.5)
 
 
+@pytest.mark.slow
 def test_shipped_hcdrnn_control_checkpoint_tracks_the_sinusoid():
     """The learned-model NMPC on the shipped H_p = 10 HCDRNN array follows path (27) for 1 s."""
     from pathlib import Path

@@ -27,6 +27,7 @@ def dataset(dataset_file):
     return load_dataset(dataset_file)
 
 
+@pytest.mark.slow
 def test_independent_simulator_replays_the_recorded_forces(dataset_file):
     """An outside simulator, reading only the file, reproduces `pose` from `forces` over 0.2 s."""
     with h5py.File(dataset_file, "r") as f:
@@ -112,6 +113,7 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, args, message):
     assert not (tmp_path / "x.h5").exists()
 
 
+@pytest.mark.slow
 def test_tracking_that_leaves_the_workspace_names_the_same_sample_as_a_check_per_sample(monkeypatch):
     """The tracking loop checks the workspace once per block of samples; the error it raises names
     the same sample, with the same message, as checking after every sample."""

@@ -58,6 +58,7 @@ def test_reference_window_is_padded_with_the_last_sample():
     torch.testing.assert_close(ctrl.seen[1][1].pose[0], short.pose[1:4])
 
 
+@pytest.mark.slow
 def test_disturbance_pulse_acts_on_its_leg_and_time_only():
     ref = hold_home(1.25)
     zero = torch.zeros(1, 6, dtype=torch.float64)

@@ -223,6 +223,7 @@ TINY = {"study": {"scenarios": 3, "seed": 5, "duration": 0.08, "chunk": 2,
         "ranges": {"disturbance_start": [0.0, 0.04], "disturbance_amplitude": [1.0, 2.0]}}
 
 
+@pytest.mark.slow
 def test_tiny_study_local_and_ray_give_identical_tables(tmp_path):
     study = mc.parse_study(TINY, "tiny.toml")
     local = mc.run_study(study, backend="local", max_concurrent=1, progress=False)

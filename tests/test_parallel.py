@@ -59,6 +59,7 @@ def _run(backend, mc, fn, tasks, **kw):
     return run_tasks(fn, tasks, backend=backend, max_concurrent=mc, progress=False, **kw)
 
 
+@pytest.mark.slow
 def test_backends_agree(ray_session):
     reference = {k: square_sum(p)["sum"] for k, p in TASKS.items()}
     for backend, mc in [*LOCAL, ("ray", 2)]:
@@ -71,6 +72,7 @@ def test_backends_agree(ray_session):
 
 
 @pytest.mark.parametrize("backend,mc", [*LOCAL, ("ray", 2)])
+@pytest.mark.slow
 def test_retry_then_success(backend, mc, tmp_path, request):
     if backend == "ray":
         request.getfixturevalue("ray_session")
@@ -83,6 +85,7 @@ def test_retry_then_success(backend, mc, tmp_path, request):
 
 
 @pytest.mark.parametrize("backend,mc", [*LOCAL, ("ray", 2)])
+@pytest.mark.slow
 def test_failure_reported_others_finish(backend, mc, request):
     if backend == "ray":
         request.getfixturevalue("ray_session")
@@ -94,6 +97,7 @@ def test_failure_reported_others_finish(backend, mc, request):
     assert [out[k].value for k in ("k0", "k2", "k3")] == [0, 20, 30]
 
 
+@pytest.mark.slow
 def test_worker_crash_local_pool():
     tasks = {f"c{i}": {"i": i, "crash": i == 2} for i in range(4)}
     out = _run("local", 2, crash, tasks, retries=1)
@@ -102,6 +106,7 @@ def test_worker_crash_local_pool():
     assert [out[k].value for k in ("c0", "c1", "c3")] == [0, 1, 3]
 
 
+@pytest.mark.slow
 def test_worker_crash_ray(ray_session):
     tasks = {f"c{i}": {"i": i, "crash": i == 1} for i in range(3)}
     out = _run("ray", 2, crash, tasks, retries=1)

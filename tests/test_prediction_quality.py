@@ -100,12 +100,14 @@ def _report(r) -> str:
     return "\n".join(rows)
 
 
+@pytest.mark.slow
 def test_trained_array_beats_persistence(results):
     print("\nheld-out MSE per step (normalised pose units)\n" + _report(results))
     assert torch.isfinite(results["model"]).all()
     assert (results["model"] < 0.05 * results["persistence"]).all(), _report(results)
 
 
+@pytest.mark.slow
 def test_training_lowers_held_out_mse(results):
     # The networks start at zero output (output_init="zero"): the array starts at its skip (ARX) term.
     # Measured (seed 1, 4 epochs): the networks move it by < 0.5 % per step, k = 1 up by 0.2 %, k = 3
@@ -115,6 +117,7 @@ def test_training_lowers_held_out_mse(results):
     assert r["model"].mean() < r["skip_only"].mean() and r["model"].mean() < r["after_epoch_1"].mean(), _report(r)
 
 
+@pytest.mark.slow
 def test_trained_array_against_linear_arx(results):
     # Measured (seed 1, 4 epochs): the cascade matches the own-lag ARX at k = 1 (its skip term is that
     # least-squares fit) but a direct k-step linear fit beats it at k = 2, 3 (about 1.2x, 1.5x), and

@@ -147,6 +147,7 @@ KILL_POINTS = {
 
 
 @pytest.mark.parametrize("point", list(KILL_POINTS))
+@pytest.mark.slow
 def test_sigkill_during_epoch_then_resume_is_bit_identical(setup, tmp_path, point):
     """SIGKILL at a named point of epoch 2, then resume at once: the checkpoints load, at most one
     epoch of events is ahead of them, and the resumed run is the uninterrupted one bit for bit."""
@@ -207,6 +208,7 @@ def run_killed(argv: list[str], prelude: str) -> None:
 
 
 @pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to name the file being written")
+@pytest.mark.slow
 def test_kill_inside_checkpoint_writes_keeps_previous_checkpoint(setup, tmp_path):
     """Three kills inside checkpoint writes, each restarted at once, then a resume: (1) half-way
     through the run's 2nd last.pt; (2) half-way through the first checkpoint the resumed run writes;

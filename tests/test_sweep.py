@@ -58,6 +58,7 @@ def local_sweep(data_file, tmp_path_factory):
     return path, out
 
 
+@pytest.mark.slow
 def test_local_sweep_writes_trials_and_ranked_summary(local_sweep):
     _, out = local_sweep
     summary = pd.read_csv(out / "summary.csv", index_col="rank")
@@ -77,6 +78,7 @@ def test_local_sweep_writes_trials_and_ranked_summary(local_sweep):
         assert ckpt["metrics"]["best_test_mse"] == pytest.approx(row["best_test_mse"], rel=1e-12)  # the selected epoch
 
 
+@pytest.mark.slow
 def test_ray_backend_gives_identical_metrics(local_sweep, data_file, tmp_path):
     ray = pytest.importorskip("ray")
     path, out = local_sweep
@@ -93,6 +95,7 @@ def test_ray_backend_gives_identical_metrics(local_sweep, data_file, tmp_path):
     pd.testing.assert_frame_equal(local, remote, check_exact=True, check_dtype=False)
 
 
+@pytest.mark.slow
 def test_resume_skips_finished_and_continues_half_done(local_sweep, data_file, tmp_path):
     path, out = local_sweep
     mtimes = {p: p.stat().st_mtime_ns for p in out.glob("trials/*/best.pt")}
@@ -112,6 +115,7 @@ def test_resume_skips_finished_and_continues_half_done(local_sweep, data_file, t
     assert changed == {out / "trials" / "hidden=3_seed1" / "best.pt"}
 
 
+@pytest.mark.slow
 def test_failing_trial_reported_others_finish(data_file, tmp_path):
     # hp = 500 passes config validation but no 0.6 s trajectory is long enough for its windows
     text = TINY.format(epochs=1).replace('"model.member_options.hidden" = [2, 3]', '"model.hp" = [2, 500]')

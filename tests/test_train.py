@@ -51,6 +51,7 @@ def one_error_line(capsys) -> str:
     "model, config, trainer",
     [("predictor_array", None, "dead_zone"), ("predictor_array", '[model]\nmember = "mlp"\n', "adam")],
 )
+@pytest.mark.slow
 def test_cli_trains_and_writes_run_dir(data_file, tmp_path, model, config, trainer):
     extra = ["--model", model, "--epochs", "2"]
     if config is not None:
@@ -99,6 +100,7 @@ def test_checkpoint_round_trip_reproduces_predictions(data_file, dataset, tmp_pa
     assert float(model.pose_scale.sum()) != 6.0  # normalisation was fitted and restored
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(data_file, tmp_path):
     full, part = tmp_path / "full", tmp_path / "part"
     assert run(data_file, full, "--model", "predictor_array", "--epochs", "4", "--seed", "3") == 0
@@ -231,6 +233,7 @@ def test_dead_zone_streams_with_lengths_match_equal_length_batch(dataset):
 
 
 @pytest.mark.parametrize("member", [None, "mlp"])
+@pytest.mark.slow
 def test_streams_training_runs_and_learns(dataset, tmp_path, member):
     from hcdrnn.train import run_training
 
@@ -246,6 +249,7 @@ def test_streams_config_validated():
         resolve_config("predictor_array", {"model": {}, "train": {"streams": 0}})
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted_online(data_file, tmp_path):
     # streams = 1 (the online rule) resumes bit-exactly too
     (tmp_path / "s1.toml").write_text("[train]\nstreams = 1\n")

@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     args = get_args_parser().parse_args(argv)
     import torch
 
-    from hcdrnn.experiments.run import EvalOptions, check_checkpoints, run_evaluation
+    from hcdrnn.experiments.run import EvalOptions, run_evaluation
 
     torch.set_num_threads(1)  # many small tensor ops: one thread is faster and deterministic
     opts = EvalOptions(args.checkpoints, args.data, args.out, tuple(args.only), tuple(args.controllers),
@@ -69,8 +69,7 @@ def main(argv: list[str] | None = None) -> int:
                                      backend=args.backend, max_concurrent=args.max_concurrent,
                                      ray_address=args.ray_address, progress=opts.progress)
         else:
-            check_checkpoints(opts)
-            report = run_evaluation(opts)
+            report = run_evaluation(opts)  # checks the checkpoints first (run.check_checkpoints)
     except (HcdrnnError, OSError) as exc:
         return report_error(exc)
     print(f"wrote {report}")

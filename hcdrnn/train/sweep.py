@@ -66,7 +66,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-
 from hcdrnn.errors import ConfigError, HcdrnnError
 from hcdrnn.fileio import read_toml
 from hcdrnn.models import list_models
