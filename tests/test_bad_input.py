@@ -540,6 +540,7 @@ SCRIPTS = {"data": ["-m", "hcdrnn.data"], "train": ["train.py"], "evaluate": ["e
            "dataset_consistency": ["bench/dataset_consistency.py"]}
 
 
+@pytest.mark.slow
 def test_no_traceback_reaches_the_terminal(env):
     """Real processes, run side by side: exit status 2, one stderr line, no traceback."""
     procs = {}

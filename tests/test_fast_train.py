@@ -110,6 +110,7 @@ def test_compiled_autograd_step_gives_the_eager_gradients(dataset):
 
 
 @pytest.mark.parametrize("member", ["hcdrnn", "gru"])
+@pytest.mark.slow
 def test_compile_config_trains_like_eager(dataset, tmp_path, monkeypatch, member):
     """`[train] compile = true` runs the whole loop through the compiled steps (traced here with the
     aot_eager backend: the same graphs, no C++ build); float32 history to rounding."""

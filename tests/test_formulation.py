@@ -176,6 +176,7 @@ def test_run_with_steps_scores_the_path_and_previews_the_formula_past_its_end():
         run_closed_loop(PLANT, ctrl, path, steps=len(path) + 1)
 
 
+@pytest.mark.slow
 def test_run_experiments_previews_every_row_and_cuts_each_to_its_path():
     exps = [tracking.EXPERIMENTS["step"], tracking.EXPERIMENTS["sinusoid"]]  # 10 s and 2.1 s
     bank = {}

@@ -425,6 +425,7 @@ def _oracle_loop(ref: Trajectory):
     return run_closed_loop(params, NMPCController(prob, initial_force=feedforward), ref)
 
 
+@pytest.mark.slow
 def test_oracle_tracks_a_reachable_set_point():
     """From rest at home to home + 2 cm on x, y, z (a quintic over 0.2 s), then hold it.
 
@@ -446,6 +447,7 @@ def test_oracle_tracks_a_reachable_set_point():
     assert res.violations == 0 and not any(i.fallback for i in res.infos)
 
 
+@pytest.mark.slow
 def test_oracle_tracks_the_paper_sinusoid():
     res = _oracle_loop(paper_sinusoid(duration=0.2))  # starts on the path (pose and rate)
     err = iae(res)[0]
