@@ -173,8 +173,11 @@ def test_study_files_load(tmp_path):
     bad.write_text("[study\nscenarios = 3\n")
     with pytest.raises(ConfigError, match="bad.toml"):
         mc.load_study(bad)
-    with pytest.raises(ConfigError, match="cannot read"):
+    with pytest.raises(ConfigError, match="study file .*missing.toml' not found"):
         mc.load_study(tmp_path / "missing.toml")
+    (tmp_path / "extra.toml").write_text("[study]\nscenarios = 3\n[other]\n")
+    with pytest.raises(ConfigError, match=r"unknown config keys/sections \['other'\] in '.*extra.toml'"):
+        mc.load_study(tmp_path / "extra.toml")
 
 
 def test_draws_are_seeded_and_independent_of_n_and_chunking():
@@ -221,6 +224,7 @@ TINY = {"study": {"scenarios": 3, "seed": 5, "duration": 0.08, "chunk": 2,
         "ranges": {"disturbance_start": [0.0, 0.04], "disturbance_amplitude": [1.0, 2.0]}}
 
 
+@pytest.mark.slow
 def test_tiny_study_local_and_ray_give_identical_tables(tmp_path):
     study = mc.parse_study(TINY, "tiny.toml")
     local = mc.run_study(study, backend="local", max_concurrent=1, progress=False)

@@ -7,9 +7,7 @@ and the field.
 
 from __future__ import annotations
 
-import contextlib
 import os
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
@@ -18,6 +16,7 @@ from hcdrnn.data.hdf5 import HDF5_SIGNATURE, HDF5_SUFFIXES, load_hdf5, write_hdf
 from hcdrnn.data.records import Dataset
 from hcdrnn.data.validation import converting, validate
 from hcdrnn.errors import DatasetError
+from hcdrnn.fileio import atomic_write
 
 
 def save_dataset(ds: Dataset, path: str | os.PathLike) -> None:
@@ -44,24 +43,15 @@ def save_csv(ds: Dataset, path: str | os.PathLike) -> None:
 
 
 def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Write through a temporary file beside ``path`` and ``os.replace`` it; on failure remove it."""
+    """:func:`hcdrnn.fileio.atomic_write`, an ``OSError`` reported as a :class:`DatasetError` naming ``path``."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DatasetError(f"{path}: cannot create the directory {path.parent}: {exc}") from exc
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}.tmp")
     try:
-        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))  # honours the umask, unlike mkstemp
-        write(tmp)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            raise DatasetError(f"{path}: cannot write: {exc}") from exc
-        raise
+        atomic_write(path, write)
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot write: {exc}") from exc
 
 
 def load_dataset(path: str | os.PathLike) -> Dataset:

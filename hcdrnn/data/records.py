@@ -18,10 +18,10 @@ import numpy as np
 
 from hcdrnn.errors import DatasetError
 from hcdrnn.plant.params import StewartParams
+from hcdrnn.plant.trajectories import POSE_NAMES
 
 FORMAT_VERSION = 1
 SUPPORTED_VERSIONS = (1,)
-POSE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")
 FORCE_NAMES = ("F1", "F2", "F3", "F4", "F5", "F6")
 REQUIRED_FIELDS = ("t", "pose", "pose_dot", "pose_ddot", "forces", "pose_ref")
 ARRAY_FIELDS = REQUIRED_FIELDS[1:]  # the (N, 6) ones
