@@ -6,8 +6,9 @@ import torch
 
 import evaluate
 import train
+from hcdrnn.control import get_controller
 from hcdrnn.data import GeneratorConfig, generate_dataset, save_dataset
-from hcdrnn.experiments.output import markdown_table
+from hcdrnn.output import markdown_table
 
 torch.set_num_threads(1)
 
@@ -27,6 +28,7 @@ def workspace(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_prediction_tables_and_figure_from_checkpoints(workspace):
     out = workspace / "results"
     args = ["--checkpoints", str(workspace / "ckpt"), "--data", str(workspace / "data.h5"), "--out", str(out),
@@ -49,14 +51,14 @@ def test_prediction_tables_and_figure_from_checkpoints(workspace):
     assert "Table 1" in report and "Table 5" in report and "fig5_training.png" in report
 
 
+@pytest.mark.slow
 def test_closed_loop_stage_writes_tables_and_figures(workspace):
     out = workspace / "results_cl"
     args = ["--checkpoints", str(workspace / "ckpt"), "--data", str(workspace / "data.h5"), "--out", str(out),
-            "--only", "sinusoid", "disturbance", "--controllers", "PID", "Computed torque (model-based)",
-            "--no-progress"]
+            "--only", "sinusoid", "disturbance", "--controllers", "pid", "computed_torque", "--no-progress"]
     assert evaluate.main(args) == 0
     table6 = pd.read_csv(out / "table6.csv", index_col="controller")
-    assert set(table6.index) == {"PID", "Computed torque (model-based)"}
+    assert set(table6.index) == {get_controller("pid").label, get_controller("computed_torque").label}
     assert (table6[["sinusoid", "disturbance"]] < 5e-3).all().all()
     metrics = pd.read_csv(out / "closed_loop_metrics.csv")
     assert (metrics["force violations"] == 0).all()
@@ -65,8 +67,12 @@ def test_closed_loop_stage_writes_tables_and_figures(workspace):
         assert (out / fig).stat().st_size > 10_000
 
 
-@pytest.mark.parametrize("extra, message", [(["--only", "bogus"], "unknown --only"),
-                                            (["--controllers", "bogus", "--only", "sinusoid"], "unknown controller")])
+@pytest.mark.parametrize("extra, message", [
+    (["--only", "bogus"], "unknown --only"),
+    (["--controllers", "pdi", "--only", "sinusoid"], "unknown controller(s) ['pdi']; valid: ['hcdrnn_nmpc'"),
+    (["--controllers", "mlp_nmpc", "--only", "sinusoid"], "mlp_hp10"),  # a registered id whose checkpoint is absent
+])
+@pytest.mark.slow
 def test_bad_names_exit_2(workspace, capsys, extra, message):
     args = ["--checkpoints", str(workspace / "ckpt"), "--data", str(workspace / "data.h5"),
             "--out", str(workspace / "bad"), "--no-progress", *extra]
@@ -116,6 +122,7 @@ def test_effort_table_is_the_mean_force_step_sum():
     assert table.loc["alternating", "sinusoid"] == pytest.approx(6 * 0.5)
 
 
+@pytest.mark.slow
 def test_shipped_hcdrnn_control_checkpoint_tracks_the_sinusoid():
     """The learned-model NMPC on the shipped H_p = 10 HCDRNN array follows path (27) for 1 s."""
     from pathlib import Path
@@ -151,3 +158,25 @@ def test_figure5_traces_the_whole_run_and_marks_the_selected_epoch():
     stars = [list(ln.get_ydata()) for ln in mse.get_lines() if ln.get_marker() == "*"]
     assert sorted(v for (v,) in stars) == [0.5, 1.0, 2.0]
     assert [list(ln.get_xdata()) for ln in chaos.get_lines() if ln.get_marker() == "o"] == [[1, 2, 3]]
+
+
+def test_report_setup_text_reads_the_nmpc_bounds_from_the_code(monkeypatch):
+    import dataclasses
+
+    from hcdrnn.control.nmpc import NMPCProblem
+    from hcdrnn.experiments import run
+
+    assert "Forces in [0, 16] N, |Δu| ≤ 2 N per sample, errors weighed in 0.1 mm (y_scale = 1e-4)." in run._setup()
+    assert "eq. (19) with K = 1, η = 0.01." in run._setup()
+
+    @dataclasses.dataclass
+    class Other(NMPCProblem):
+        u_min: float = 1.0
+        u_max: float = 12.0
+        du_max: float = 0.5
+        y_scale: float = 1e-3
+        eta: float = 0.05
+
+    monkeypatch.setattr(run, "NMPCProblem", Other)
+    assert "Forces in [1, 12] N, |Δu| ≤ 0.5 N per sample, errors weighed in 1 mm (y_scale = 1e-3)." in run._setup()
+    assert "η = 0.05." in run._setup()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,10 +11,18 @@ import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
+from hcdrnn.control.nmpc import NMPCProblem
+from hcdrnn.control.registry import (
+    CONTROL_SUFFIX,
+    check_controllers,
+    controller_specs,
+    get_controller,
+    load_control_models,
+)
 from hcdrnn.data.dataset import load_dataset
 from hcdrnn.errors import ConfigError
-from hcdrnn.experiments import figures, paper, prediction, tracking
-from hcdrnn.experiments.output import save_figure, write_table, write_text
+from hcdrnn.experiments import REPORT_MARKERS, figures, paper, prediction, tracking
+from hcdrnn.output import save_figure, write_table, write_text
 from hcdrnn.parallel import run_tasks
 from hcdrnn.plant.params import default_params
 
@@ -21,10 +30,8 @@ PREDICTION_STAGES = ("table1", "table2", "table5", "fig5")
 CLOSED_LOOP = {**tracking.EXPERIMENTS, **tracking.ABLATIONS}  # stage name -> Experiment
 STAGES = PREDICTION_STAGES + tuple(CLOSED_LOOP)
 DEFAULT_STAGES = PREDICTION_STAGES + tuple(tracking.EXPERIMENTS)  # the ablations are opt-in
-# Control models: the arrays trained for H_p = 10 (checkpoints/<name>_hp10), see REPORT.md.
-CONTROL_SUFFIX = "_hp10"
 # Controllers drawn in the path and force figures (all are in the tables).
-FIGURE_CONTROLLERS = ("HCDRNN-NMPC", "DRNN-NMPC", "Linear MPC (ARX)", "Oracle NMPC (true plant)", "PID", "Sliding mode")
+FIGURE_CONTROLLERS = ("hcdrnn_nmpc", "drnn_nmpc", "arx_mpc", "oracle_nmpc", "pid", "sliding_mode")
 
 
 @dataclass(frozen=True)
@@ -33,7 +40,7 @@ class EvalOptions:
     data: Path = Path("data/stewart.h5")
     out: Path = Path("results")
     only: tuple[str, ...] = ()  # stages (PREDICTION_STAGES and CLOSED_LOOP names); empty: DEFAULT_STAGES
-    controllers: tuple[str, ...] = ()  # controller names; empty: all
+    controllers: tuple[str, ...] = ()  # controller identifiers (hcdrnn.control.registry); empty: all available
     progress: bool = True
     # where the closed-loop runs go (hcdrnn.parallel; one task per group of controllers, as many
     # groups as workers): worker processes (None: the CPU count; 1: this process), local or on Ray
@@ -48,9 +55,44 @@ class EvalOptions:
         return tuple(s for s in STAGES if s in (self.only or DEFAULT_STAGES))
 
 
+# Zoo members each prediction stage reads (any one of them is enough for the stage to write something).
+STAGE_MODELS = {"table1": tuple(prediction.TABLE1_SIZES), "table2": tuple(prediction.ZOO),
+                "table5": tuple(prediction.ZOO), "fig5": ("hcdrnn",)}
+
+
+def check_checkpoints(opts: EvalOptions) -> None:
+    """Raise :class:`ConfigError`, before any work, when the run cannot write what it was asked for:
+    ``opts.checkpoints`` is not a directory, a selected controller is not registered or its control
+    checkpoint is missing, the directory holds no checkpoint of the zoo while a selected stage reads
+    checkpoints, or no selected stage has what it needs. Checks that ``CHECKPOINTS/<name>/best.pt``
+    exist; loading them checks them."""
+    stages, where = opts.stages(), f"--checkpoints {str(opts.checkpoints)!r}"
+    if not opts.checkpoints.is_dir():
+        raise ConfigError(f"{where}: no such directory")
+    selected = [get_controller(c) for c in check_controllers(opts.controllers, "--controllers: ")]
+    control = [c for s in controller_specs() for c in s.checkpoints]
+    names = list(dict.fromkeys([*prediction.ZOO, *control]))
+    found = {n for n in names if (opts.checkpoints / n / "best.pt").is_file()}
+    learned = [s for s in selected if s.checkpoints]
+    for spec in learned:
+        for c in spec.checkpoints:
+            path = opts.checkpoints / c / "best.pt"
+            if not path.is_file():
+                raise ConfigError(f"--controllers {spec.name!r} needs the checkpoint {str(path)!r}, which is missing")
+    reads = [s for s in stages if s in PREDICTION_STAGES or not opts.controllers or learned]
+    if reads and not found:
+        raise ConfigError(f"{where}: no checkpoint of the model zoo (looked for <name>/best.pt, name in {names}); "
+                          f"the stages {reads} read them")
+    usable = [s for s in stages if s not in PREDICTION_STAGES or found & set(STAGE_MODELS[s])]
+    if not usable:
+        raise ConfigError(f"{where}: nothing to evaluate: the stages {list(stages)} need one of "
+                          f"{sorted({m for s in stages for m in STAGE_MODELS[s]})}, found only {sorted(found)}")
+
+
 def run_evaluation(opts: EvalOptions) -> Path:
     """Run the selected stages; write ``results/`` and return the path of ``REPORT.md``."""
     stages = opts.stages()
+    check_checkpoints(opts)
     dataset = load_dataset(opts.data)
     zoo, missing = prediction.load_zoo(opts.checkpoints)
     sections: list[str] = []
@@ -71,7 +113,7 @@ def run_evaluation(opts: EvalOptions) -> Path:
 
 def _kept_monte_carlo(report: Path) -> str:
     """The Monte-Carlo section of an existing REPORT.md (``evaluate.py --monte-carlo``), kept on a rerun."""
-    begin, end = "<!-- monte-carlo -->", "<!-- /monte-carlo -->"
+    begin, end = REPORT_MARKERS
     text = report.read_text() if report.exists() else ""
     i, j = text.find(begin), text.find(end)
     return "\n\n" + text[i : j + len(end)] + "\n" if 0 <= i < j else ""
@@ -113,16 +155,20 @@ def _prediction_stage(stage: str, zoo, dataset, out: Path) -> str:
 
 # ------------------------------------------------------------------------------ tracking
 def _controllers(opts: EvalOptions, dataset) -> dict:
-    names = [n for n in ("hcdrnn", "drnn", "mlp", "gru") if (opts.checkpoints / f"{n}{CONTROL_SUFFIX}").exists()]
-    control_zoo, _ = prediction.load_zoo(opts.checkpoints, [f"{n}{CONTROL_SUFFIX}" for n in names])
-    models = {name.removesuffix(CONTROL_SUFFIX): t.model for name, t in control_zoo.items()}
-    factories = tracking.controller_factories(default_params(), models, dataset)
+    """Identifier -> factory (:func:`tracking.controller_factories`) of ``opts.controllers``, or of every
+    registered controller whose control checkpoints are in ``opts.checkpoints``, in the registry's order."""
+    present = lambda s: all((opts.checkpoints / c / "best.pt").exists() for c in s.checkpoints)  # noqa: E731
     if opts.controllers:
-        unknown = sorted(set(opts.controllers) - set(factories))
-        if unknown:
-            raise ConfigError(f"unknown controller(s) {unknown}; available: {list(factories)}")
-        factories = {k: v for k, v in factories.items() if k in opts.controllers}
-    return factories
+        specs = [get_controller(n) for n in check_controllers(opts.controllers, "--controllers: ")]
+        for s in specs:
+            if not present(s):
+                raise ConfigError(f"controller {s.name!r} needs the control checkpoint(s) "
+                                  f"{[str(opts.checkpoints / c / 'best.pt') for c in s.checkpoints]}")
+    else:
+        specs = [s for s in controller_specs() if present(s)]
+    models = load_control_models(opts.checkpoints, [c for s in specs for c in s.checkpoints])
+    factories = tracking.controller_factories(default_params(), models, dataset)
+    return {k: v for k, v in factories.items() if k in {s.name for s in specs}}
 
 
 def _closed_loop_runs(opts: EvalOptions, experiments: list[str], dataset) -> tuple[list[tracking.Run], list[str]]:
@@ -133,12 +179,13 @@ def _closed_loop_runs(opts: EvalOptions, experiments: list[str], dataset) -> tup
     workers = opts.max_concurrent or os.cpu_count() or 1
     groups: list[list[str]] = [[] for _ in range(min(workers, len(factories)))]
     load = [0.0] * len(groups)
-    for name in sorted(factories, key=lambda n: -_expected_cost(n, factories[n])):  # longest first
+    for name in sorted(factories, key=lambda n: -get_controller(n).cost):  # longest first
         g = load.index(min(load))
         groups[g].append(name)
-        load[g] += _expected_cost(name, factories[name])
-    tasks = {" + ".join(g): {"checkpoints": str(opts.checkpoints), "data": str(opts.data), "run": g,
-                             "controllers": opts.controllers, "experiments": experiments} for g in groups if g}
+        load[g] += get_controller(name).cost
+    tasks = {" + ".join(get_controller(c).label for c in g): {
+        "checkpoints": str(opts.checkpoints), "data": str(opts.data), "run": g, "experiments": experiments}
+        for g in groups if g}
     outcomes = run_tasks(run_controllers, tasks, backend=opts.backend, max_concurrent=opts.max_concurrent,
                          ray_address=opts.ray_address, retries=0, progress=opts.progress, desc="closed loop")
     runs = [r for o in outcomes.values() if o.ok for r in o.value]
@@ -146,21 +193,11 @@ def _closed_loop_runs(opts: EvalOptions, experiments: list[str], dataset) -> tup
     return runs, [f"{k}: {o.error}" for k, o in outcomes.items() if not o.ok]
 
 
-# Rough solve time per step (ms, a batch of 4 experiments, one core) for balancing the workers.
-_COSTS = {"Oracle": 195.0, "GRU": 60.0, "HCDRNN-NMPC": 46.0, "MLP": 46.0, "DRNN": 40.0, "Fuzzy": 35.0,
-          "paper solver": 5.0, "ARX": 12.0}
-
-
-def _expected_cost(name: str, make) -> float:
-    cost = [v for k, v in _COSTS.items() if k in name]
-    return min(cost) if cost else (40.0 if tracking.is_nmpc(make) else 4.0)
-
-
 def run_controllers(task: dict) -> list[tracking.Run]:
     """A group of controllers on the experiments (a task of :func:`_closed_loop_runs`; runs in a worker):
     all of them on every experiment with the same fixed forces as one batched loop
     (:func:`tracking.run_experiments`); the NMPC ablations only for the NMPCs."""
-    opts = EvalOptions(Path(task["checkpoints"]), Path(task["data"]), controllers=tuple(task["controllers"]))
+    opts = EvalOptions(Path(task["checkpoints"]), Path(task["data"]), controllers=tuple(task["run"]))
     factories = _controllers(opts, load_dataset(opts.data))
     batches: dict[tuple, list[str]] = {}
     for name in task["experiments"]:
@@ -168,7 +205,7 @@ def run_controllers(task: dict) -> list[tracking.Run]:
         batches.setdefault((exp.fixed_forces, exp.nmpc_only), []).append(name)
     runs = []
     for (_, nmpc_only), names in batches.items():
-        makes = {c: factories[c] for c in task["run"] if tracking.is_nmpc(factories[c]) or not nmpc_only}
+        makes = {c: factories[c] for c in task["run"] if get_controller(c).nmpc or not nmpc_only}
         if not makes:
             continue
         torch.manual_seed(0)
@@ -182,12 +219,12 @@ def _tracking_outputs(runs: list[tracking.Run], out: Path) -> str:
     by_exp: dict[str, dict] = {}
     for r in runs:
         by_exp.setdefault(r.experiment, {})[r.controller] = r.result
-    detail = pd.DataFrame([{"experiment": r.experiment, "controller": r.controller, **r.metrics,
+    detail = pd.DataFrame([{"experiment": r.experiment, "controller": r.label, **r.metrics,
                             "diverged": r.result.failure or ""} for r in runs])
     write_table(out, "closed_loop_metrics", detail.set_index("experiment"), "All closed-loop metrics")
     if "two_frequency" in by_exp:
         df = tracking.error_range_table(runs, "two_frequency")
-        df.loc["paper (HCDRNN-NMPC)"] = [f"[{lo:.3e}, {hi:.3e}]" for lo, hi in paper.TABLE3.values()]
+        df.loc[f"paper ({get_controller('hcdrnn_nmpc').label})"] = [f"[{lo:.3e}, {hi:.3e}]" for lo, hi in paper.TABLE3.values()]
         text.append(write_table(out, "table3", df, "Table 3: tracking-error range (m) on x, y, z, two-frequency path (28)",
                                 ["Error = reference − position over the whole run; a diverged run's range is up to its stop."]))
     if "step" in by_exp:
@@ -195,19 +232,22 @@ def _tracking_outputs(runs: list[tracking.Run], out: Path) -> str:
                                 "Table 4: tracking-error range (m) on x, y, z, two-level step path (29)",
                                 ["The paper's Table 4 lost its values in the OCR; its text gives [-5.1, 5.5] (units unclear)."]))
     table6 = tracking.iae_table(runs)
-    table6["paper IAE"] = [paper.TABLE6.get(_paper_name(c)) for c in table6.index]
+    ids = {r.label: r.controller for r in runs}
+    table6["paper IAE"] = [paper.TABLE6.get(ids[c]) for c in table6.index]
     text.append(write_table(out, "table6", table6, "Table 6: IAE (eq. 25, mean |R − Y| over x, y, z, m)",
                             ["The paper does not say on which experiment its single IAE per controller was measured."]))
     text.append(write_table(out, "table6_effort", tracking.effort_table(runs),
                             "Control effort (mean Σ|ΔF| over the six legs per sample, N)",
                             ["Beside Table 6: an NMPC that chatters shows here, not in the IAE."]))
     text.append(_differences(runs))
-    text.append(_figures(by_exp, out))
+    text.append(_figures(by_exp, {r.controller: r.label for r in runs}, out))
     return "\n".join(text)
 
 
 def _setup() -> str:
     """How the closed-loop runs were set up (from the code's own constants, so it cannot drift)."""
+    nmpc = {f.name: f.default for f in dataclasses.fields(NMPCProblem)}  # the experiments keep these defaults
+    paper_k = NMPCProblem(None, solver="paper").iterations  # K when not given
     return "\n".join([
         "How these runs were set up (judgement calls, all configurable; docs/results.md gives the evidence):",
         "",
@@ -224,51 +264,49 @@ def _setup() -> str:
         "- Offset-free disturbance estimate of the NMPCs: "
         + (f"on, κ = {tracking.DISTURBANCE_GAIN}." if tracking.DISTURBANCE_GAIN > 0 else "off."),
         f"- Gauss–Newton NMPCs run {tracking.NMPC_ITERATIONS} iteration per sample from the shifted previous plan "
-        "(the real-time iteration); the paper solver is eq. (19) with K = 1, η = 0.01.",
+        f"(the real-time iteration); the paper solver is eq. (19) with K = {paper_k}, η = {nmpc['eta']:g}.",
         "- Every NMPC tracks the paths as given, the raw steps of (29) included. Ablation `step_smoothed` "
         "(`python evaluate.py --only step_smoothed`): the NMPCs track the reference trajectory "
         f"r(t+k) = w(t+k) − α^k (w(t) − y(t)), α = {tracking.STEP_REFERENCE_SMOOTHING}, errors still against the raw steps.",
         "- All six forces are driven; the paper's link-1-only variant is the ablation `sinusoid_link1`.",
-        "- Forces in [0, 16] N, |Δu| ≤ 2 N per sample, errors weighed in 0.1 mm (y_scale = 1e-4).",
+        f"- Forces in [{nmpc['u_min']:g}, {nmpc['u_max']:g}] N, |Δu| ≤ {nmpc['du_max']:g} N per sample, errors weighed "
+        f"in {nmpc['y_scale'] * 1e3:g} mm (y_scale = {nmpc['y_scale']:.0e})".replace("e-0", "e-") + ".",
     ]) + "\n"
 
 
 def _differences(runs: list[tracking.Run]) -> str:
     """Measured IAE on path (27) against the paper's single IAE per controller, with the ratios."""
     sin = {r.controller: r.metrics["IAE xyz"] for r in runs if r.experiment == "sinusoid" and not r.result.failure}
+    label = {r.controller: r.label for r in runs}
     lines = ["## Where the closed-loop results differ from the paper", "", _setup()]
-    compared = [(c, sin[c], paper.TABLE6[_paper_name(c)]) for c in sin if _paper_name(c)]
+    compared = [(label[c], sin[c], paper.TABLE6[c]) for c in sin if c in paper.TABLE6]
     if compared:
         lines += ["IAE on path (27) (m, mean over x, y, z) against the paper's one IAE per controller (its experiment "
                   "is not stated):", ""]
         lines += [f"- {c}: measured {m:.2e}, paper {p:.2e}: {m / p:.3g}× the paper's" for c, m, p in compared]
-    learned = sorted((m, c) for c, m in sin.items() if "NMPC" in c or "MPC" in c)
+    learned = sorted((m, label[c]) for c, m in sin.items() if get_controller(c).nmpc)
     if learned:
         lines += ["", "The predictive controllers on path (27), best first: "
                   + ", ".join(f"{c} {m:.2e}" for m, c in learned) + "."]
-    oracle, hcdrnn = sin.get("Oracle NMPC (true plant)"), sin.get("HCDRNN-NMPC")
+    oracle, hcdrnn = sin.get("oracle_nmpc"), sin.get("hcdrnn_nmpc")
     if oracle is not None and hcdrnn is not None:
         lines += ["", f"The NMPC that knows the true plant (the oracle, (H_p, H_u) = {tracking.ORACLE_HORIZONS}) "
                       f"reaches {oracle:.2e} m on path (27), {oracle / 2.9e-8:.3g}× the paper's HCDRNN-NMPC IAE "
-                      f"(2.9e-8 m); the HCDRNN-NMPC measured here reaches {hcdrnn:.2e} m, {hcdrnn / oracle:.3g}× the "
-                      "oracle and " f"{hcdrnn / 2.9e-8:.3g}× the paper's. No learned model can beat the oracle on the "
+                      f"(2.9e-8 m); the {label['hcdrnn_nmpc']} measured here reaches {hcdrnn:.2e} m, "
+                      f"{hcdrnn / oracle:.3g}× the oracle and {hcdrnn / 2.9e-8:.3g}× the paper's. No learned model can beat the oracle on the "
                       "same plant and sampling, so the paper's figure needs a model about as good as the true plant "
                       "(docs/nmpc-formulation.md)."]
     return "\n".join(lines) + "\n"
 
 
-def _paper_name(controller: str) -> str | None:
-    return {"PID": "PID", "Sliding mode": "Sliding mode", "Fuzzy NMPC (TS)": "Fuzzy NMPC",
-            "DRNN-NMPC": "DRNN-NMPC", "HCDRNN-NMPC": "HCDRNN-NMPC"}.get(controller)
-
-
-def _figures(by_exp: dict[str, dict], out: Path) -> str:
+def _figures(by_exp: dict[str, dict], labels: dict[str, str], out: Path) -> str:
+    """Figures 6–13 of the runs ``by_exp[experiment][controller id]``, drawn under their ``labels``."""
     lines = ["## Figures 6–13"]
     numbers = {"sinusoid": (6, 7), "two_frequency": (8, 9), "step": (10, 11)}
     for exp, (n3d, nforce) in numbers.items():
         if exp not in by_exp:
             continue
-        subset = {k: v for k, v in by_exp[exp].items() if k in FIGURE_CONTROLLERS}
+        subset = {labels[k]: v for k, v in by_exp[exp].items() if k in FIGURE_CONTROLLERS}
         title = CLOSED_LOOP[exp].title
         save_figure(figures.path_3d(subset, f"Tracking the {title}"), out / f"fig{n3d}_{exp}_path.png")
         save_figure(figures.force_link(subset, f"Force on link 1, {title}"), out / f"fig{nforce}_{exp}_force1.png")
@@ -278,14 +316,14 @@ def _figures(by_exp: dict[str, dict], out: Path) -> str:
     if "disturbance" in by_exp:
         pulse = tracking.EXPERIMENTS["disturbance"].disturbances[0]
         window = (pulse.start, pulse.end)
-        subset = {k: v for k, v in by_exp["disturbance"].items() if k in FIGURE_CONTROLLERS}
+        subset = {labels[k]: v for k, v in by_exp["disturbance"].items() if k in FIGURE_CONTROLLERS}
         save_figure(figures.tracking_error(subset, "Disturbance rejection: 0.4 N on link 2, 1.0–1.4 s", window),
                     out / "fig12_disturbance.png")
         save_figure(figures.error_log(subset, "Tracking error, 0.4 N on link 2, 1.0–1.4 s", window),
                     out / "disturbance_error_log.png")
-        main = by_exp["disturbance"].get("HCDRNN-NMPC") or next(iter(by_exp["disturbance"].values()))
-        name = "HCDRNN-NMPC" if "HCDRNN-NMPC" in by_exp["disturbance"] else next(iter(by_exp["disturbance"]))
-        save_figure(figures.disturbance_figure(main, name, window), out / "fig13_disturbance_detail.png")
+        name = "hcdrnn_nmpc" if "hcdrnn_nmpc" in by_exp["disturbance"] else next(iter(by_exp["disturbance"]))
+        save_figure(figures.disturbance_figure(by_exp["disturbance"][name], labels[name], window),
+                    out / "fig13_disturbance_detail.png")
         lines += ["![Figure 12](fig12_disturbance.png)", "![error, log scale](disturbance_error_log.png)",
                   "![Figure 13](fig13_disturbance_detail.png)"]
     return "\n\n".join(lines) + "\n"
