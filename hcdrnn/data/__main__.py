@@ -10,6 +10,7 @@ from pathlib import Path
 
 from hcdrnn.errors import ArgumentParser, ConfigError, DatasetError, HcdrnnError, report
 from hcdrnn.fileio import check_output_file
+from hcdrnn.parallel import limit_threads
 
 
 def get_args_parser() -> argparse.ArgumentParser:
@@ -70,10 +71,8 @@ def generate(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = get_args_parser().parse_args(argv)
-    import torch
-
     # The simulation runs many small tensor ops: one thread is faster than several (and deterministic).
-    torch.set_num_threads(1)
+    limit_threads(1)
     try:
         if args.command == "generate":
             generate(args)

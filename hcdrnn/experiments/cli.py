@@ -20,6 +20,7 @@ from pathlib import Path
 from hcdrnn.errors import ArgumentParser, HcdrnnError
 from hcdrnn.errors import report as report_error
 from hcdrnn.fileio import check_output_dir
+from hcdrnn.parallel import limit_threads
 
 __all__ = ["get_args_parser", "main"]
 
@@ -55,11 +56,9 @@ def get_args_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the command line ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     args = get_args_parser().parse_args(argv)
-    import torch
-
     from hcdrnn.experiments.run import EvalOptions, run_evaluation
 
-    torch.set_num_threads(1)  # many small tensor ops: one thread is faster and deterministic
+    limit_threads(1)  # torch and NumPy's BLAS: many small ops, one thread is faster
     opts = EvalOptions(args.checkpoints, args.data, args.out, tuple(args.only), tuple(args.controllers),
                        not args.no_progress, args.max_concurrent, args.backend, args.ray_address)
     try:

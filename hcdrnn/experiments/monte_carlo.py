@@ -66,6 +66,7 @@ import torch
 from hcdrnn.control.registry import check_controllers, get_controller
 from hcdrnn.errors import ConfigError, HcdrnnError
 from hcdrnn.experiments import REPORT_MARKERS
+from hcdrnn.parallel import limit_threads
 
 __all__ = [
     "DEFAULT_RANGES",
@@ -327,7 +328,7 @@ def run_chunk(payload: dict[str, Any]) -> dict[str, Any]:
     from hcdrnn.plant.params import PlantBatch, default_params
 
     start = time.perf_counter()
-    torch.set_num_threads(1)
+    limit_threads(1)  # torch and NumPy's BLAS: many small ops, one thread is faster
     torch.manual_seed(0)
     scenarios = [Scenario(**s) for s in payload["scenarios"]]
     controller = payload["controller"]

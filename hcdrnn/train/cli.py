@@ -20,6 +20,7 @@ from typing import Any
 from hcdrnn.errors import ArgumentParser, ConfigError, HcdrnnError, report
 from hcdrnn.fileio import check_output_dir
 from hcdrnn.models import list_models
+from hcdrnn.parallel import limit_threads
 
 __all__ = ["get_args_parser", "main", "model_choice"]
 
@@ -97,12 +98,10 @@ def sweep_main(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Run the command line ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     args = get_args_parser().parse_args(argv)
-    import torch
-
     from hcdrnn.data import load_dataset
     from hcdrnn.train import load_checkpoint, load_toml, resolve_config, run_training, write_config
 
-    torch.set_num_threads(1)  # many tiny ops: one thread is much faster here
+    limit_threads(1)  # torch and NumPy's BLAS: many small ops, one thread is faster
     if args.sweep is None and args.data is None:
         get_args_parser().error("the following arguments are required: --data")
     if args.sweep is not None:

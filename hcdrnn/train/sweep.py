@@ -70,6 +70,7 @@ from hcdrnn.errors import ConfigError, HcdrnnError
 from hcdrnn.fileio import read_toml
 from hcdrnn.models import list_models
 from hcdrnn.models.registry import get_model_config_class, get_model_defaults
+from hcdrnn.parallel import limit_threads
 from hcdrnn.train.config import TrainConfig, load_toml, resolve_config
 
 __all__ = ["SWEEP_KEYS", "SweepSpec", "Trial", "expand_trials", "finished_row", "load_sweep", "run_sweep", "run_trial"]
@@ -362,15 +363,13 @@ def _resume_point(trial_dir: Path, config: dict[str, Any], fingerprint: str) -> 
 def run_trial(payload: dict[str, Any]) -> dict[str, Any]:
     """Train one trial (a :func:`hcdrnn.parallel.run_tasks` task); returns its summary row and
     writes ``metrics.json`` (the done marker) into its run directory last."""
-    import torch
-
     from hcdrnn.models import build_model
     from hcdrnn.output import write_text
     from hcdrnn.train.checkpoint import load_checkpoint
     from hcdrnn.train.config import write_config
     from hcdrnn.train.loop import run_training
 
-    torch.set_num_threads(1)
+    limit_threads(1)  # torch and NumPy's BLAS: many small ops, one thread is faster
     t0 = time.perf_counter()
     config, trial_dir, logdir = payload["config"], Path(payload["trial_dir"]), Path(payload["logdir"])
     dataset = _dataset(payload["data"])
