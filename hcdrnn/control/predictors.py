@@ -39,6 +39,7 @@ from torch.utils._pytree import tree_flatten, tree_map, tree_unflatten
 from hcdrnn.control.base import Measurement
 from hcdrnn.control.sensitivity import AffineMap, ArrayLinearisation, cached, context_key, supported_member
 from hcdrnn.errors import ConfigError
+from hcdrnn.plant.dynamics import forward_dynamics
 from hcdrnn.plant.params import StewartParams
 from hcdrnn.plant.simulate import check_dt, rk4_step
 
@@ -334,18 +335,81 @@ class PlantPredictor:
         self.q = _finite_or(q, zero if self.q is None else self.q)
         self.qd = _finite_or(qd, zero if self.qd is None else self.qd)
 
-    def predict(self, forces: Tensor) -> Tensor:
+    def predict(self, forces: Tensor, stages: list | None = None) -> Tensor:
         q, qd, out = self.q, self.qd, []
         for k in range(self.hp):
-            q, qd = rk4_step(q, qd, forces[..., k, :].to(self.dtype), self.dt, self.params, substeps=self.substeps)
+            q, qd = rk4_step(q, qd, forces[..., k, :].to(self.dtype), self.dt, self.params, substeps=self.substeps,
+                             stages=stages)
             out.append(q)
         return torch.stack(out, dim=-2)  # (..., B, H_p, 6)
+
+    def linearise(self, forces: np.ndarray, seed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """``Ŷ (..., B, H_p, 6)`` and, given ``seed = ∂F/∂U`` (H_p·6, n), ``∂Ŷ/∂U (..., B, H_p·6, n)``.
+
+        ``Ŷ`` is :meth:`predict` (the same rollout). The sensitivities follow the RK4 rollout forward:
+        the rollout records its ``4·substeps·H_p`` stage points, one batched reverse pass with six
+        adjoint replicas gives the acceleration's Jacobian ``∂a/∂(q, q̇, F)`` (6 × 18) at all of them,
+        and the stages are chained in NumPy (:func:`_rk4_sensitivities`). Exact, as autograd through
+        :meth:`predict` is, but the plant runs forward once plus one batched pass instead of forward
+        and backward over ``H_p·6`` replicas.
+        """
+        F = torch.from_numpy(np.asarray(forces)).to(self.dtype)
+        stages: list | None = None if seed is None else []
+        with torch.no_grad():
+            Y = self.predict(F, stages)
+        if seed is None:
+            return Y.numpy(), None
+        jac = self._stage_jacobians(stages, F)
+        return Y.numpy(), _rk4_sensitivities(jac, seed, self.hp, self.substeps, self.dt / self.substeps)
+
+    def _stage_jacobians(self, stages: list, forces: Tensor) -> np.ndarray:
+        """``∂a/∂(q, q̇, F)`` (S, ..., B, 6, 18) of the plant's acceleration at the S recorded stage points."""
+        shape = (*forces.shape[:-2], 6)
+        per = len(stages) // self.hp
+        q = torch.stack([x.expand(shape) for x, _ in stages])  # (S, ..., B, 6)
+        qd = torch.stack([x.expand(shape) for _, x in stages])
+        F = forces.movedim(-2, 0).repeat_interleave(per, 0)  # the force held over each stage's step
+        x = torch.cat([q, qd, F], -1)
+        select = torch.eye(6, dtype=x.dtype).reshape(6, *([1] * (x.ndim - 1)), 6)  # replica i: output i's adjoint
+        with torch.enable_grad():
+            reps = x.unsqueeze(0).repeat(6, *([1] * x.ndim)).requires_grad_(True)  # (6, S, ..., B, 18)
+            accel = forward_dynamics(reps[..., :6], reps[..., 6:12], reps[..., 12:], self.params)
+            (grad,) = torch.autograd.grad((accel * select).sum(), reps)
+        return grad.movedim(0, -2).numpy()
 
     def commit(self, forces: Tensor) -> None:
         pass
 
     def prime(self, poses: Tensor, forces: Tensor) -> None:
         """Nothing to do: the oracle starts from the measured pose and rate."""
+
+
+def _rk4_sensitivities(jac: np.ndarray, seed: np.ndarray, hp: int, substeps: int, h: float) -> np.ndarray:
+    """``∂Ŷ/∂U (..., hp·6, n)`` of an RK4 rollout from a fixed initial state, by forward sensitivities.
+
+    ``jac`` (S, ..., 6, 18): ``∂a/∂(q, q̇, F)`` at the ``S = 4·substeps·hp`` stage points in rollout
+    order; ``seed`` (hp·6, n): ``∂F/∂U``, force ``k`` held over step ``k``; ``h``: the RK4 step. With
+    ``x = (q, q̇)`` and ``f(x, F) = (q̇, a)``, each stage's tangent is ``dk = ∂f/∂x dx_i + ∂f/∂F dF_k``
+    at ``dx_i = dx + c_i h dk_{i−1}``, and ``dx ← dx + h/6 (dk₁ + 2dk₂ + 2dk₃ + dk₄)``.
+    """
+    lead, n = jac.shape[1:-2], seed.shape[-1]
+    G = seed.reshape(hp, 6, n)
+    dx = np.zeros((*lead, 12, n), dtype=np.result_type(jac, seed))
+    out = np.empty((*lead, hp * 6, n), dtype=dx.dtype)
+    s = 0
+    for k in range(hp):
+        for _ in range(substeps):
+            dks, di = [], dx
+            for c in (0.5, 0.5, 1.0, None):
+                J = jac[s]
+                s += 1
+                dk = np.concatenate([di[..., 6:, :], J[..., :12] @ di + J[..., 12:] @ G[k]], -2)
+                dks.append(dk)
+                if c is not None:
+                    di = dx + (c * h) * dk
+            dx = dx + (h / 6.0) * (dks[0] + 2 * dks[1] + 2 * dks[2] + dks[3])
+        out[..., 6 * k : 6 * k + 6, :] = dx[..., :6, :]
+    return out
 
 
 class LinearPredictor(_HistoryPredictor):

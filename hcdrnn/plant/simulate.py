@@ -22,19 +22,24 @@ def rk4_step(
     substeps: int = 1,
     disturbance: torch.Tensor | None = None,
     accel: torch.Tensor | None = None,
+    stages: list | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Advance ``(q, q̇)`` by ``dt`` with ``forces`` (..., 6) held constant, in ``substeps`` RK4 steps.
 
     ``accel``, if given, is ``forward_dynamics(q, qd, forces, params, disturbance)`` already computed
     by the caller: the first stage reuses it instead of evaluating it again (the same numbers).
+    ``stages``, if given, gets the ``(q, q̇)`` of each of the ``4·substeps`` stages appended in order
+    (the points where the dynamics is evaluated, for sensitivities along the step).
     """
     h = dt / substeps
 
-    def f(q_, qd_):
-        return qd_, forward_dynamics(q_, qd_, forces, params, disturbance)
+    def f(q_, qd_, known=None):
+        if stages is not None:
+            stages.append((q_, qd_))
+        return qd_, forward_dynamics(q_, qd_, forces, params, disturbance) if known is None else known
 
     for i in range(substeps):
-        k1q, k1v = (qd, accel) if i == 0 and accel is not None else f(q, qd)
+        k1q, k1v = f(q, qd, accel if i == 0 else None)
         k2q, k2v = f(q + 0.5 * h * k1q, qd + 0.5 * h * k1v)
         k3q, k3v = f(q + 0.5 * h * k2q, qd + 0.5 * h * k2v)
         k4q, k4v = f(q + h * k3q, qd + h * k3v)
