@@ -39,8 +39,8 @@ def _close(x: torch.Tensor, ref: torch.Tensor) -> bool:
 @pytest.mark.parametrize("batch, hp, hu, substeps", [(1, 3, 2, 1), (3, 4, 4, 2), (2, 5, 1, 1), (1, 6, 3, 2),
                                                      (4, 10, 10, 1)])
 def test_plant_fast_path_matches_autograd(batch, hp, hu, substeps):
-    """Ŷ and ∂Ŷ/∂U at random states and forces equal autograd's to 1e-10 relative; the line search's
-    candidates (extra leading axes, no seed) equal predict's."""
+    """Ŷ and ∂Ŷ/∂U at random states and forces equal autograd's to 1e-10 relative (Ŷ is predict's
+    exactly); the line search's candidates (extra leading axes, no seed) equal predict's."""
     pred = _oracle(batch, hp, substeps, seed=hp + batch)
     problem = NMPCProblem(pred, hp=hp, hu=hu)
     g = torch.Generator().manual_seed(hu)
@@ -49,6 +49,8 @@ def test_plant_fast_path_matches_autograd(batch, hp, hu, substeps):
     Y, J = problem.linearise(U)
     assert J.shape == J_ref.shape == (batch, hp * 6, hu * 6)
     assert _close(Y, Y_ref) and _close(J, J_ref)
+    with torch.no_grad():
+        assert torch.equal(Y, problem.predict(U))  # the same rollout as predict, bit for bit
     assert float(J_ref.abs().max()) > 0
     for lead in ((3,), (2, 3)):
         cands = 8.0 + 2.0 * torch.randn(*lead, batch, hu, 6, generator=g, dtype=D)
