@@ -105,3 +105,12 @@ def test_oracle_closed_loop_fast_equals_autograd():
         assert not any(info.fallback for info in out.infos)
         runs.append(out.requested)
     assert (runs[0] - runs[1]).abs().max() <= 1e-9 * runs[1].abs().max()
+
+
+def test_per_row_plant_has_no_fast_path():
+    """A PlantBatch (one plant per row) cannot take the replicated Jacobian pass: no fast path."""
+    from hcdrnn.plant.params import PlantBatch
+
+    plant = default_params()
+    pred = PlantPredictor(PlantBatch.from_params([plant, plant]), 0.01, substeps=1, hp=2)
+    assert pred.linearise(np.full((2, 2, 6), 8.0), np.eye(12)) is None

@@ -343,7 +343,8 @@ class PlantPredictor:
             out.append(q)
         return torch.stack(out, dim=-2)  # (..., B, H_p, 6)
 
-    def linearise(self, forces: np.ndarray, seed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    def linearise(self, forces: np.ndarray,
+                  seed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None] | None:
         """``Ŷ (..., B, H_p, 6)`` and, given ``seed = ∂F/∂U`` (H_p·6, n), ``∂Ŷ/∂U (..., B, H_p·6, n)``.
 
         ``Ŷ`` is :meth:`predict` (the same rollout). The sensitivities follow the RK4 rollout forward:
@@ -351,8 +352,10 @@ class PlantPredictor:
         adjoint replicas gives the acceleration's Jacobian ``∂a/∂(q, q̇, F)`` (6 × 18) at all of them,
         and the stages are chained in NumPy (:func:`_rk4_sensitivities`). Exact, as autograd through
         :meth:`predict` is, but the plant runs forward once plus one batched pass instead of forward
-        and backward over ``H_p·6`` replicas.
+        and backward over ``H_p·6`` replicas. None (no fast path) for a per-row plant (``PlantBatch``).
         """
+        if not isinstance(self.params, StewartParams):
+            return None
         F = torch.from_numpy(np.asarray(forces)).to(self.dtype)
         stages: list | None = None if seed is None else []
         with torch.inference_mode():  # nothing here needs autograd's bookkeeping (a rollout ~15 % faster than no_grad)
