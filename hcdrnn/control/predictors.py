@@ -358,7 +358,7 @@ class PlantPredictor:
             return None
         F = torch.from_numpy(np.asarray(forces)).to(self.dtype)
         stages: list | None = None if seed is None else []
-        with torch.inference_mode():  # nothing here needs autograd's bookkeeping (a rollout ~15 % faster than no_grad)
+        with torch.no_grad():  # not inference_mode: the plant caches its parameter tensors for later autograd
             Y = self.predict(F, stages)
         if seed is None:
             return Y.numpy(), None
