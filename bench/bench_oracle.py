@@ -34,7 +34,7 @@ from hcdrnn.experiments import tracking
 from hcdrnn.parallel import limit_threads
 from hcdrnn.plant import default_params
 
-ORACLE = "Oracle NMPC (true plant)"
+ORACLE = "oracle_nmpc"  # registry identifier
 BATCHES = {1: ("sinusoid",), 4: ("sinusoid", "two_frequency", "step", "disturbance")}
 
 
