@@ -16,7 +16,7 @@ from hcdrnn.plant.trajectories import paper_sinusoid
 
 D = torch.float64
 TOL = 1e-10
-ORACLE = "Oracle NMPC (true plant)"
+ORACLE = "oracle_nmpc"  # registry identifier
 
 
 def _oracle(batch: int, hp: int, substeps: int, seed: int) -> PlantPredictor:
@@ -92,7 +92,7 @@ def test_oracle_closed_loop_fast_equals_autograd():
     plant = default_params()
     exp = tracking.EXPERIMENTS["sinusoid"]
     ref = exp.path(0.01)
-    q0, qd0, u0 = tracking._start(exp, ref, plant)
+    q0, qd0, u0 = tracking.initial_conditions(exp, ref, plant)
     setup = tracking.NMPCSetup(horizons={ORACLE: (4, 3)})
     make = tracking.controller_factories(plant, {}, None, setup=setup)[ORACLE]
     runs = []
