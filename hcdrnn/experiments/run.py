@@ -139,18 +139,35 @@ def _prediction_stage(stage: str, zoo, dataset, out: Path) -> str:
                            "Table 5: DRNN against HCDRNN (train and test), with the MLP and GRU baselines",
                            [units, "Paper: DRNN step-3 training MSE 9.10e-1 is probably 9.10e-3 (docs/paper.md §7). "
                                    "The paper's normalisation is unknown, so its values are not in our units."])
+        scores = prediction.table5_scores(zoo, dataset)
         return text + "\n" + write_table(
-            out, "table5_scores", prediction.table5_scores(zoo, dataset),
+            out, "table5_scores", scores,
             "Table 5b: k-step MSE on the test split, recorded forces and random plans (planning score)",
             [units.replace("its training-data scale", "the spread of the fitted training poses"),
              "test k: the recorded forces; planning k: from every test origin a seeded random force plan "
              "(0-16 N, ±2 N/sample, independent of the state) drives the true plant; the model predicts its response.",
              "ARX: least squares on the training trajectories less the validation set; the best window "
-             "(n_y, n_u <= 4) is chosen on the validation set."])
+             "(n_y, n_u <= 4) is chosen on the validation set."]) + "\n" + _prediction_targets(scores, zoo)
     if "hcdrnn" not in zoo:
         return "## Figure 5\n\nSkipped: no HCDRNN checkpoint.\n"
     save_figure(prediction.figure5(zoo["hcdrnn"]), out / "fig5_training.png")
     return "## Figure 5: training traces (HCDRNN, n = 7)\n\n![Figure 5](fig5_training.png)\n"
+
+
+def _prediction_targets(scores: pd.DataFrame, zoo) -> str:
+    """Table 5b against the targets: the best zoo member, and the HCDRNN array, at or below the best ARX."""
+    members = [prediction.ZOO.get(n, n) for n in zoo]
+    arx = scores.loc[[i for i in scores.index if str(i).startswith("ARX")]].min()
+    best = scores.loc[members].min()
+    lines = ["Against the targets (each column of Table 5b; ratio < 1: below the best least-squares ARX):", ""]
+    rows = [("best zoo member", best)]
+    if "hcdrnn" in zoo:
+        rows.append((prediction.ZOO.get("hcdrnn", "hcdrnn"), scores.loc[prediction.ZOO.get("hcdrnn", "hcdrnn")]))
+    for name, row in rows:
+        ratio = row / arx
+        verdict = "met" if bool((ratio <= 1).all()) else f"missed in {int((ratio > 1).sum())} of {len(ratio)} columns, by up to {float(ratio.max()) - 1:.2%}"
+        lines.append(f"- {name} ≤ best ARX: {verdict} (ratios " + ", ".join(f"{v:.5g}" for v in ratio) + ")")
+    return "\n".join(lines) + "\n"
 
 
 # ------------------------------------------------------------------------------ tracking
@@ -240,6 +257,7 @@ def _tracking_outputs(runs: list[tracking.Run], out: Path) -> str:
                             "Control effort (mean Σ|ΔF| over the six legs per sample, N)",
                             ["Beside Table 6: an NMPC that chatters shows here, not in the IAE."]))
     text.append(_differences(runs))
+    text.append(_closed_loop_targets(runs))
     text.append(_figures(by_exp, {r.controller: r.label for r in runs}, out))
     return "\n".join(text)
 
@@ -296,6 +314,33 @@ def _differences(runs: list[tracking.Run]) -> str:
                       f"{hcdrnn / oracle:.3g}× the oracle and {hcdrnn / 2.9e-8:.3g}× the paper's. No learned model can beat the oracle on the "
                       "same plant and sampling, so the paper's figure needs a model about as good as the true plant "
                       "(docs/nmpc-formulation.md)."]
+    return "\n".join(lines) + "\n"
+
+
+def _closed_loop_targets(runs: list[tracking.Run], subject: str = "hcdrnn_nmpc") -> str:
+    """The HCDRNN-NMPC against the closed-loop targets, per experiment: IAE ≤ 1/10 of PID's, effort ≤ 2×
+    the oracle's, no force or rate violation and no fallback; its IAE against the oracle and the ARX-MPC."""
+    got = {(r.experiment, r.controller): r for r in runs if not r.result.failure}
+    exps = [e for e in dict.fromkeys(r.experiment for r in runs) if (e, subject) in got]
+    if not exps:
+        return ""
+    lines = [f"## Against the targets ({get_controller(subject).label})", "",
+             "| experiment | IAE ÷ PID's (≤ 0.1) | effort ÷ oracle's (≤ 2) | violations, fallbacks | IAE ÷ oracle's | IAE ÷ ARX-MPC's |",
+             "|---|---|---|---|---|---|"]
+    for e in exps:
+        m = got[(e, subject)].metrics
+        ratio = lambda other, key: (f"{m[key] / got[(e, other)].metrics[key]:.3g}"  # noqa: E731
+                                    if (e, other) in got else "–")
+        pid = ratio("pid", "IAE xyz")
+        met = "" if pid == "–" else (" (met)" if float(pid) <= 0.1 else f" (missed, {float(pid) / 0.1:.3g}×)")
+        effort = ratio("oracle_nmpc", "effort |dF| (N)")
+        lines.append(f"| {e} | {pid}{met} | {effort} | {m['force violations']}, {m['fallbacks']} | "
+                     f"{ratio('oracle_nmpc', 'IAE xyz')} | {ratio('arx_mpc', 'IAE xyz')} |")
+    lines += ["", f"- The oracle here plans over {tracking.ORACLE_HORIZONS}, its best formulation; the target "
+              f"'IAE ≤ 3× the oracle at the same formulation' ({tracking.LEARNED_HORIZONS}) is measured with "
+              "`bench/nmpc_formulation.py` (docs/nmpc-formulation.md §7).",
+              "- On the step path the error right after each jump equals its height for every controller, "
+              "which sets the IAE there."]
     return "\n".join(lines) + "\n"
 
 
