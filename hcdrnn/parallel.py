@@ -78,10 +78,6 @@ def limit_threads(threads: int = 1) -> None:
     threadpool_limits(limits=threads, user_api="blas")
 
 
-def _set_single_thread() -> None:
-    limit_threads(1)
-
-
 def _call(fn: Callable[[Any], Any], payload: Any) -> tuple[bool, Any, str | None, float]:
     """Run ``fn(payload)``; never raises (but KeyboardInterrupt): ``(ok, value or error, traceback, seconds)``."""
     t0 = time.perf_counter()
@@ -94,7 +90,7 @@ def _call(fn: Callable[[Any], Any], payload: Any) -> tuple[bool, Any, str | None
 
 def _worker_call(fn: Callable[[Any], Any], payload: Any) -> tuple[bool, Any, str | None, float]:
     """:func:`_call` in a pool or Ray worker (one torch thread)."""
-    _set_single_thread()
+    limit_threads()
     return _call(fn, payload)
 
 
@@ -180,7 +176,7 @@ def _new_pool(workers: int):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_set_single_thread)
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=limit_threads)
 
 
 def _run_pool(fn, tasks, workers, retries, bar) -> dict[str, TaskOutcome]:

@@ -275,7 +275,7 @@ class ArrayPredictor(_HistoryPredictor):
         else:
             with torch.no_grad():
                 _, after = self.array.step(self.pose_hist, self.force_hist, self._levels(plan), self.state)
-        self.state = _repair_state(after, lambda: self._initial_state(self.pose_hist.shape[0]))
+        self.state = _repair_state(after, self._initial_state(self.pose_hist.shape[0]))
         self._last_eval = None
         self._push(measurement, last_force)
 
@@ -291,8 +291,7 @@ class ArrayPredictor(_HistoryPredictor):
 
 
 def _repair_state(state: Any, initial: Any) -> Any:
-    """Rows (leading axis) of ``state`` with any non-finite leaf replaced by the same rows of ``initial``
-    (a state, or a function that builds it: called only when a row needs repair)."""
+    """Rows (leading axis) of ``state`` with any non-finite leaf replaced by the same rows of ``initial``."""
     leaves, spec = tree_flatten(state)
     if not leaves:
         return state
@@ -301,7 +300,7 @@ def _repair_state(state: Any, initial: Any) -> Any:
         bad |= ~torch.isfinite(leaf.reshape(leaf.shape[0], -1)).all(-1)
     if not bool(bad.any()):
         return state
-    init_leaves, _ = tree_flatten(initial() if callable(initial) else initial)
+    init_leaves, _ = tree_flatten(initial)
     fixed = [torch.where(bad.reshape(-1, *([1] * (s.ndim - 1))), i, s) for s, i in zip(leaves, init_leaves)]
     return tree_unflatten(fixed, spec)
 
