@@ -128,3 +128,45 @@ def test_numpy_active_set_step_equals_torch():
         ref = problem._active_set_step(U, r, A, u_prev, rounds=4 * n)
         new = _NumpySolver.of(problem).active_set_step(U.numpy(), r.numpy(), A.numpy(), u_prev.numpy(), 4 * n)
         assert np.abs(new - ref.numpy()).max() <= TOL * (1 + float(U.abs().max())), trial
+
+
+def test_free_step_is_the_active_set_solution_when_no_limit_binds():
+    """With loose limits the damped Gauss–Newton step is taken directly (no working set); it equals the torch
+    active-set solve, and with tight limits the direct step is refused (a limit would block it)."""
+    g = np.random.default_rng(4)
+    pred = random_context(random_array("hcdrnn", "all", hp=4, seed=2))
+    taken = 0
+    for trial in range(20):
+        hu, batch = int(g.integers(1, 5)), int(g.integers(1, 4))
+        problem = NMPCProblem(pred, hp=4, hu=hu, solver="gauss_newton", u_min=0.0, u_max=16.0, du_max=5.0)
+        solver, n = _NumpySolver.of(problem), 6 * hu
+        u_prev = torch.tensor(8.0 + g.standard_normal((batch, 6)))
+        U = problem.project(torch.tensor(8.0 + g.standard_normal((batch, hu, 6))), u_prev)
+        A = problem._residual_jacobian(torch.tensor(0.1 * g.standard_normal((batch, 24, n))),
+                                       torch.zeros(batch, 24, dtype=torch.bool))
+        r = torch.tensor(0.1 * g.standard_normal((batch, A.shape[1])))
+        free = solver._free_step
+        steps = []
+        solver._free_step = lambda *a, f=free, s=steps: s.append(f(*a)) or s[-1]  # record what it returns
+        ref = problem._active_set_step(U, r, A, u_prev, rounds=4 * n)
+        new = solver.active_set_step(U.numpy(), r.numpy(), A.numpy(), u_prev.numpy(), 4 * n)
+        assert np.abs(new - ref.numpy()).max() <= TOL * (1 + float(U.abs().max())), trial
+        taken += sum(step is not None for step in steps)
+    assert taken > 10
+    tight = _NumpySolver.of(NMPCProblem(pred, hp=4, hu=1, solver="gauss_newton", **TIGHT))
+    H, g0 = np.eye(6)[None], np.full((1, 6), -10.0)  # the free step +10 N on every leg, rate limit 0.6 N
+    zero = np.zeros((1, 12))
+    assert tight._free_step(H, g0, zero - 0.6, zero + 0.6, 1e-12) is None
+
+
+@pytest.mark.parametrize("du_max", [0.3, 50.0])  # the rate limits bind, or only the box does
+def test_numpy_projection_equals_torch_exactly(du_max):
+    g = torch.Generator().manual_seed(0)
+    pred = random_context(random_array("drnn", "own", hp=4, seed=3))
+    for hu, lead in [(1, ()), (3, ()), (4, (5,))]:
+        problem = NMPCProblem(pred, hp=4, hu=hu, solver="gauss_newton", u_min=6.0, u_max=10.5, du_max=du_max)
+        u_prev = problem.clip_previous(8.0 + 3.0 * torch.randn(2, 6, generator=g, dtype=D))
+        U = 8.0 + 3.0 * torch.randn(*lead, 2, hu, 6, generator=g, dtype=D)
+        new = torch.from_numpy(_NumpySolver.of(problem).project(U.numpy(), u_prev.numpy()))
+        ref = torch.stack([problem.project(u, u_prev) for u in U.reshape(-1, 2, hu, 6)]).reshape(U.shape)
+        assert torch.equal(new, ref)

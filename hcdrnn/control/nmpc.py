@@ -660,6 +660,7 @@ class _NumpySolver:
         k = problem._structure(n, problem.dtype)
         self.C = k["C"].numpy()  # (2n, n): rates, then box
         self.D = k["D"].numpy()
+        self._rate_rows = (math.nan, None)  # (√ρ₂ / u_scale, the Δu residuals' rows of A), built on first use
         self.du, self.lo_u, self.hi_u = (k[key].numpy() for key in ("du", "u_min", "u_max"))
         self.use = k["use"].numpy()
         self.cols = np.tile(b["free"].numpy(), problem.hu).astype(self.dtype)  # free columns of A
@@ -675,15 +676,30 @@ class _NumpySolver:
 
     # ------------------------------------------------------------------ pieces (NumPy twins of the torch ones)
     def linearise(self, U: np.ndarray, jacobian: bool = True):
-        return self.problem.predictor.linearise(U[..., self.idx, :], self.seed if jacobian else None)
+        return self._evaluate(U[..., self.idx, :], self.seed if jacobian else None)
+
+    def _bind(self) -> bool:
+        """Bind the predictor's fast path to its current context for one solve (its ``linearisation`` where it
+        has one, else ``linearise``); False where there is none."""
+        predictor = self.problem.predictor
+        bind = getattr(predictor, "linearisation", None)
+        self._evaluate = predictor.linearise if bind is None else bind()
+        return self._evaluate is not None
 
     def clip_previous(self, u_prev: np.ndarray) -> np.ndarray:
         return np.minimum(np.maximum(np.where(np.isnan(u_prev), 0.0, u_prev), self.u_min), self.u_max)
 
     def project(self, U: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """:meth:`NMPCProblem.project` of ``U (..., B, H_u, 6)``."""
-        out, prev = np.empty(np.broadcast_shapes(U.shape, u_prev.shape[:-1] + (1, 6)), dtype=U.dtype), u_prev
         hold = self.held.any() or bool(np.isnan(U).any())  # else the where below is the identity
+        if not hold:  # the box clip is the answer when it meets the rate limits (then each row's interval holds it)
+            boxed = np.minimum(np.maximum(U, self.u_min), self.u_max)
+            first = np.abs(boxed[..., :1, :] - u_prev[..., None, :])
+            if (first <= self.du_max).all() and (np.abs(np.diff(boxed, axis=-2)) <= self.du_max).all():
+                if U.shape[:-2] == u_prev.shape[:-1]:
+                    return boxed
+                return np.broadcast_to(boxed, np.broadcast_shapes(U.shape, u_prev.shape[:-1] + (1, 6))).copy()
+        out, prev = np.empty(np.broadcast_shapes(U.shape, u_prev.shape[:-1] + (1, 6)), dtype=U.dtype), u_prev
         for j in range(U.shape[-2]):
             u = U[..., j, :]
             if hold:
@@ -699,8 +715,7 @@ class _NumpySolver:
         p = self.problem
         lead = Y.shape[:-2]
         e = (R - Y) / p.y_scale * math.sqrt(p.rho1)
-        full = np.concatenate([np.broadcast_to(u_prev[..., None, :], (*U.shape[:-2], 1, 6)), U], -2)
-        du = np.diff(full, axis=-2) / p.u_scale * math.sqrt(p.rho2)
+        du = np.concatenate([U[..., :1, :] - u_prev[..., None, :], np.diff(U, axis=-2)], -2) / p.u_scale * math.sqrt(p.rho2)
         above, below = np.maximum(Y - self.y_max, 0.0), np.maximum(self.y_min - Y, 0.0)
         w = (above - below) / p.y_scale * math.sqrt(p.rho_y)
         active = ((above > 0) | (below > 0)).reshape(*lead, -1)
@@ -714,7 +729,11 @@ class _NumpySolver:
         p = self.problem
         n = jac.shape[-1]
         a_e = -math.sqrt(p.rho1) / p.y_scale * jac
-        a_d = np.broadcast_to(math.sqrt(p.rho2) / p.u_scale * self.D, (jac.shape[0], n, n))
+        scale = math.sqrt(p.rho2) / p.u_scale
+        if self._rate_rows[0] != scale:
+            self._rate_rows = (scale, scale * self.D[None])
+        rows = self._rate_rows[1]
+        a_d = rows if jac.shape[0] == 1 else np.broadcast_to(rows, (jac.shape[0], n, n))
         a_w = math.sqrt(p.rho_y) / p.y_scale * active[..., None].astype(jac.dtype) * jac
         a = np.concatenate([a_e, a_d, a_w], 1)
         return a * self.cols if p.fixed_forces else a
@@ -723,6 +742,8 @@ class _NumpySolver:
     def solve(self, reference: Tensor, u_prev: Tensor, initial_guess: Tensor | None):
         """``(U, Y, cost, iterations, converged, outside)`` as torch, or None where the fast path does not apply."""
         p = self.problem
+        if not self._bind():
+            return None
         R = reference.detach().to(p.dtype).numpy()
         u = self.clip_previous(u_prev.detach().to(p.dtype).numpy())
         U = np.repeat(u[:, None], p.hu, 1) if initial_guess is None else initial_guess.detach().to(p.dtype).numpy()
@@ -785,6 +806,10 @@ class _NumpySolver:
             grounded = grounded & (state[:, rate] != 0)
             state[:, box] = np.where(grounded, 0, state[:, box])
             grounded = grounded | (state[:, box] != 0)
+        if not state.any():  # the first round from an empty working set: the model's free minimiser, if feasible
+            free = self._free_step(H, g0, lo, hi, rel)
+            if free is not None:
+                return self.project(U + free.reshape(U.shape), u_prev) - U
         # ‖r + A δ‖² = ‖Q₀ᵀr + R₀ δ‖² + const (A = Q₀R₀): each round's least squares on R₀ (n rows), not A
         Q0, R0 = np.linalg.qr(A)
         b0 = (Q0.transpose(0, 2, 1) @ r[..., None])[..., 0]
@@ -839,6 +864,16 @@ class _NumpySolver:
             if done.all():
                 break
         return self.project(U + delta.reshape(U.shape), u_prev) - U
+
+    def _free_step(self, H, g0, lo, hi, rel):
+        """``δ = −H⁻¹g₀``, the damped Gauss–Newton step with no limit working, if no limit blocks it in any
+        batch row (then it is the active-set solve's first and last round); else None."""
+        delta = -np.linalg.solve(H, g0[..., None])[..., 0]
+        q = delta @ self.C.T
+        eps = rel * (1.0 + np.abs(delta).max(1, keepdims=True))
+        room = np.maximum(np.where(q < 0, -lo, hi), 0.0)
+        blocked = self.use & (np.abs(q) > eps) & (room < np.abs(q))
+        return None if blocked.any() else delta
 
     def gauss_newton(self, U, R, u_prev):
         p = self.problem

@@ -28,7 +28,8 @@ Every predictor assumes batch rows are independent (row ``b`` of ``Ŷ`` depends 
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -72,7 +73,9 @@ class Predictor(Protocol):
     # Optional, the NMPC's fast path (hcdrnn.control.sensitivity): ``linearise(forces, seed=None)`` with
     # NumPy ``forces (..., B, H_p, 6)`` returns ``(Ŷ, ∂Ŷ/∂F · seed)`` as NumPy arrays (the Jacobian None
     # without a seed), the same numbers as ``predict`` and its autograd Jacobian to rounding, or None
-    # where the predictor has no fast path in its current set-up; the NMPC then uses autograd.
+    # where the predictor has no fast path in its current set-up; the NMPC then uses autograd. A predictor
+    # may also offer ``linearisation()``: ``linearise`` bound to its current context (one NMPC solve calls it
+    # several times on one context).
 
 
 # --------------------------------------------------------------------------------- helpers
@@ -209,6 +212,12 @@ class ArrayPredictor(_HistoryPredictor):
     def linearise(self, forces: np.ndarray, seed: np.ndarray | None = None) -> tuple[np.ndarray, Any] | None:
         """``Ŷ`` and ``∂Ŷ/∂F · seed`` by forward sensitivities (:class:`~hcdrnn.control.sensitivity.ArrayLinearisation`),
         from the current context (either ``state`` mode); None for a member type without a fast path."""
+        evaluate = self.linearisation()
+        return None if evaluate is None else evaluate(forces, seed)
+
+    def linearisation(self) -> Callable[..., tuple[np.ndarray, Any]] | None:
+        """:meth:`linearise` bound to the current context, for several calls on one context (one NMPC solve);
+        None for a member type without a fast path."""
         lin = self._sensitivity
         if lin is None:
             return None
@@ -216,7 +225,7 @@ class ArrayPredictor(_HistoryPredictor):
             lin = self._sensitivity = ArrayLinearisation(self.array, self.hp)
         ctx = cached(self, (lin, *context_key(self.pose_hist, self.force_hist, self.state)),
                      lambda: lin.context(self.pose_hist, self.force_hist, self.state))
-        return lin(ctx, forces, seed)
+        return functools.partial(lin, ctx)
 
     def _array_version(self) -> tuple[int, ...]:
         """:func:`~hcdrnn.control.sensitivity.module_version` of the array (its in-place modification

@@ -103,11 +103,35 @@ class ArrayLinearisation:
         if self.kind == "mlp":
             self.layers = [(_np(w), None if not member.biases else _np(member.biases[i])) for i, w in
                            enumerate(member.weights)][1:]
+        if self.kind == "drnn":
+            self.w_ctx = p["w_ctx"][: 6 * hp]
+            self.chaos = _np(member.chaos)[: 6 * hp] if isinstance(member, HCDRNN) else None
         if self.kind == "gru":
             self.w_hh = p["w_hh"]
             self.b_hh = None if member.b_hh is None else p["b_hh"]
         self.pose_mean, self.pose_scale = _np(array.pose_mean), _np(array.pose_scale)
         self.force_mean, self.force_scale = _np(array.force_mean), _np(array.force_scale)
+        self._split_rows(cfg.n_y * 6)
+        self._seeded: tuple[np.ndarray, tuple] | None = None  # (seed, its constant tangent drive)
+
+    def _split_rows(self, ny6: int) -> None:
+        """Split every ``R_k`` by the parts of ``Z``: measured history (fixed within a solve), planned
+        forces (fixed within a call) and earlier levels' predictions (the only part the recursion fills)."""
+        fut = slice(self.ly + self.lu - 6 * self.hp, self.ly + self.lu)
+        hist = np.r_[0:ny6, self.ly : fut.start]
+        stacked = np.concatenate(self.rows)  # (hp·(6K + 6), size)
+        self.hist_rows, self.fut_rows = stacked[:, hist].T.copy(), stacked[:, fut].T.copy()
+        self.hist_bias = np.concatenate(self.bias)[:, 0]
+        if self.b_out is not None:  # the read-out bias joins the affine part of each level
+            self.hist_bias.reshape(self.hp, -1)[:, 6 * self.K :] += self.b_out[: 6 * self.hp].reshape(self.hp, 6)
+        # level k reads the predictions of levels 0..k−1 only (its later columns meet zeros in Z)
+        self.pred_rows = [r[:, ny6 : ny6 + 6 * k].T.copy() for k, r in enumerate(self.rows)]
+        width, hp6 = 6 * self.K + 6, 6 * self.hp
+        earlier = np.zeros((self.hp, width, hp6))  # R_k on the predictions, as one strictly lower block triangle
+        for k, r in enumerate(self.rows):
+            earlier[k, :, : 6 * k] = r[:, ny6 : ny6 + 6 * k]
+        self.earlier_drive = earlier[:, : 6 * self.K].reshape(self.hp, 6, self.K, hp6)
+        self.earlier_affine = earlier[:, 6 * self.K :]
 
     @staticmethod
     def _input_weights(member: nn.Module) -> tuple[Tensor, Tensor | None]:
@@ -121,16 +145,23 @@ class ArrayLinearisation:
     # ------------------------------------------------------------------ context
     def context(self, pose_hist: Tensor, force_hist: Tensor, state: Any) -> dict[str, np.ndarray]:
         """NumPy constants of one solve: the normalised history part of ``Z`` and the members' state terms."""
-        a = self.array
-        y = (pose_hist[..., pose_hist.shape[-2] - self.n_y :, :] - a.pose_mean) / a.pose_scale  # (B, n_y, 6)
-        u = (force_hist[..., force_hist.shape[-2] - (self.n_u - 1) :, :] - a.force_mean) / a.force_scale
-        out = {"y": _np(y.flatten(-2)), "u": _np(u.flatten(-2))}
+        ph, fh = _np(pose_hist), _np(force_hist)
+        y = (ph[..., ph.shape[-2] - self.n_y :, :] - self.pose_mean) / self.pose_scale  # (B, n_y, 6)
+        u = (fh[..., fh.shape[-2] - (self.n_u - 1) :, :] - self.force_mean) / self.force_scale
+        hist = np.concatenate([y.reshape(*y.shape[:-2], -1), u.reshape(*u.shape[:-2], -1)], -1)
+        base = hist @ self.hist_rows + self.hist_bias  # (B, hp·(6K + 6)): history and bias terms
+        out = {"base": base}
         levels = state[: self.hp]
         if self.kind == "drnn":  # the context term Σ_k (W^D − aZ) γ(t−k): a constant offset of the drive
-            groups = {"context": -3, "z": -2}  # the group axis of each state field
-            stacked = type(levels[0])(*(torch.cat(f, groups[name]) for name, f in zip(levels[0]._fields, zip(*levels))))
-            weight = a.member._context_weight(stacked, slice(0, 6 * self.hp))
-            out["ctx"] = _np((weight * stacked.context).sum(-1))  # (B, G, n)
+            weight = self.w_ctx  # (G, n, v)
+            if self.chaos is not None:  # HCDRNN: W^D − a·Z(t)
+                z = _np(torch.cat([level.z for level in levels], -2))  # (B, G, n)
+                weight = weight - (self.chaos[:, None] * z)[..., None]
+            context = _np(torch.cat([level.context for level in levels], -3))  # (B, G, n, v)
+            drive = (weight * context).sum(-1).reshape(*base.shape[:-1], self.hp, 6 * self.K)
+            folded = base.reshape(*base.shape[:-1], self.hp, 6 * self.K + 6).copy()
+            folded[..., : 6 * self.K] += drive
+            out["base"] = folded.reshape(base.shape)
         elif self.kind == "gru":
             h = torch.cat([s.hidden for s in levels], -2)  # (B, G, h)
             out["h"] = _np(h)
@@ -145,31 +176,47 @@ class ArrayLinearisation:
         """
         lead = forces.shape[:-2]
         fut = ((forces - self.force_mean) / self.force_scale).reshape(*lead, -1)
-        hist_y = np.broadcast_to(ctx["y"], (*lead, ctx["y"].shape[-1]))
-        hist_u = np.broadcast_to(ctx["u"], (*lead, ctx["u"].shape[-1]))
-        ny6 = hist_y.shape[-1]
-        zeros = np.zeros((*lead, self.ly - ny6), dtype=hist_y.dtype)
-        Z = np.concatenate([hist_y, zeros, hist_u, fut], -1)[..., None]  # (..., L, 1)
-        dZ = None
-        if seed is not None:
-            dZ = np.zeros((*lead, Z.shape[-2], seed.shape[-1]), dtype=Z.dtype)
-            dZ[..., self.ly + hist_u.shape[-1] :, :] = seed / np.tile(self.force_scale, self.hp)[:, None]
         K6 = 6 * self.K
+        base = (ctx["base"] + fut @ self.fut_rows).reshape(*lead, self.hp, K6 + 6)  # R_k Z without predictions
+        P = np.empty((*lead, 6 * self.hp), dtype=base.dtype)  # the levels' normalised predictions
+        coefs = None if seed is None else np.empty((*lead, self.hp, 6, self.K), dtype=base.dtype)
         for k in range(self.hp):
             g = slice(6 * k, 6 * k + 6)
-            s = self.rows[k] @ Z + self.bias[k]  # (..., 6K + 6, 1)
-            y, coef = self._head(s[..., :K6, 0].reshape(*lead, 6, self.K), ctx, g, dZ is not None)
-            row = ny6 + 6 * k
-            Z[..., row : row + 6, 0] = s[..., K6:, 0] + y
-            if dZ is not None:
-                ds = self.rows[k] @ dZ  # (..., 6K + 6, n)
-                dd = ds[..., :K6, :].reshape(*lead, 6, self.K, -1)
-                dZ[..., row : row + 6, :] = ds[..., K6:, :] + (coef[..., None, :] @ dd)[..., 0, :]
-        P = Z[..., ny6 : ny6 + 6 * self.hp, 0].reshape(*lead, self.hp, 6)
-        Y = self.pose_mean + self.pose_scale * P
-        if dZ is None:
+            s = base[..., k, :] if k == 0 else base[..., k, :] + P[..., : 6 * k] @ self.pred_rows[k]
+            y, coef = self._head(s[..., :K6].reshape(*lead, 6, self.K), ctx, g, coefs is not None)
+            P[..., g] = s[..., K6:] + y
+            if coefs is not None:
+                coefs[..., k, :, :] = coef
+        Y = self.pose_mean + self.pose_scale * P.reshape(*lead, self.hp, 6)
+        if coefs is None:
             return Y, None
-        return Y, np.tile(self.pose_scale, self.hp)[:, None] * dZ[..., ny6 : ny6 + 6 * self.hp, :]
+        return Y, np.tile(self.pose_scale, self.hp)[:, None] * self._tangents(coefs, seed)
+
+    def _tangents(self, coefs: np.ndarray, seed: np.ndarray) -> np.ndarray:
+        """``∂P/∂U (..., hp·6, n)`` of the normalised predictions from the levels' drive gradients ``coefs``.
+
+        Level k's tangent is ``direct_k + T_k ∂P/∂U``: ``direct_k`` through the planned forces,
+        ``T_k = [coef_k ⊙ drive rows; affine rows]`` of ``R_k`` on the earlier levels' predictions. ``T`` is
+        strictly lower block triangular, so ``(I − T) ∂P/∂U = direct`` is solved by block forward substitution.
+        """
+        lead, hp6 = coefs.shape[:-3], 6 * self.hp
+        affine, drive = self._seed_drive(seed)
+        c = coefs[..., None, :]  # (..., hp, 6, 1, K)
+        dP = (affine + (c @ drive)[..., 0, :]).reshape(*lead, hp6, -1)  # the direct terms, (..., hp·6, n)
+        T = (self.earlier_affine + (c @ self.earlier_drive)[..., 0, :]).reshape(*lead, hp6, hp6)
+        for k in range(1, self.hp):
+            rows = slice(6 * k, 6 * k + 6)
+            dP[..., rows, :] += T[..., rows, : 6 * k] @ dP[..., : 6 * k, :]
+        return dP
+
+    def _seed_drive(self, seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``R_k`` applied to the planned forces' tangents ``seed / σ_u``: its affine rows ``(hp, 6, n)`` and
+        drive rows ``(hp, 6, K, n)`` (constant for one seed; cached)."""
+        if self._seeded is None or self._seeded[0] is not seed:
+            rows = (self.fut_rows.T @ (seed / np.tile(self.force_scale, self.hp)[:, None])).reshape(self.hp, -1, seed.shape[-1])
+            K6 = 6 * self.K
+            self._seeded = (seed, (rows[:, K6:], rows[:, :K6].reshape(self.hp, 6, self.K, -1)))
+        return self._seeded[1]
 
     def _head(self, drive: np.ndarray, ctx: dict[str, np.ndarray], g: slice,
               grad: bool) -> tuple[np.ndarray, np.ndarray | None]:
@@ -177,7 +224,7 @@ class ArrayLinearisation:
         its gradient with respect to the drive (the members of one level are independent)."""
         w_out = self.w_out[g]
         if self.kind == "drnn":
-            gamma = np.tanh(drive + ctx["ctx"][..., g, :])
+            gamma = np.tanh(drive)  # the context term is folded into the drive (:meth:`context`)
             y = (w_out * gamma).sum(-1)
             coef = w_out * (1.0 - gamma * gamma) if grad else None
         elif self.kind == "mlp":
@@ -204,7 +251,7 @@ class ArrayLinearisation:
                 a_c = w_out * (1.0 - update) * (1.0 - cand * cand)
                 a_u = w_out * (h - cand) * update * (1.0 - update)
                 coef = np.concatenate([a_c * r_c * reset * (1.0 - reset), a_u, a_c], -1)
-        return (y if self.b_out is None else y + self.b_out[g]), coef
+        return y, coef  # the read-out bias b_out is part of the level's affine rows (:meth:`_split_rows`)
 
 
 class AffineMap:
