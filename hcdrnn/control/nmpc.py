@@ -822,19 +822,10 @@ class _NumpySolver:
         for _ in range(rounds):
             work = state != 0
             if work.any():
-                wf = work.astype(dt)
-                Cm = C * wf[..., None]  # working rows; the others 0
-                G = self.CCt * (wf[:, :, None] * wf[:, None, :])
-                G[:, diag, diag] += 1.0 - wf  # C_W C_Wᵀ, 1 off it
-                target = np.where(state < 0, lo, np.where(state > 0, hi, 0.0))
-                X = np.linalg.solve(G, np.concatenate([Cm, target[..., None]], -1))
-                GC = X[..., :n]
-                CmT = Cm.transpose(0, 2, 1)
-                P = self.eye - CmT @ GC  # projector onto the null space of C_W
-                dp = (CmT @ X[..., n:])[..., 0]  # C_W δ_p = the bounds
+                GC, P, dp = self._working_set(work, np.where(state < 0, lo, np.where(state > 0, hi, 0.0)))
                 RP, b = R0 @ P, b0 + (R0 @ dp[..., None])[..., 0]
-            else:  # no working rows (in every batch row): G = I, X = 0, so P = I and δ_p = 0 exactly
-                GC, P, dp, RP, b = np.zeros((batch, 2 * n, n), dtype=dt), self.eye, np.zeros((batch, n), dtype=dt), R0, b0
+            else:  # no working rows (in every batch row): P = I, δ_p = 0 and no multipliers
+                GC, P, dp, RP, b = None, self.eye, np.zeros((batch, n), dtype=dt), R0, b0
             # y = argmin ‖R₀ P y + b₀ + R₀ δ_p‖² + λ‖y‖², by QR of the stacked system
             Q1, R1 = np.linalg.qr(np.concatenate([RP, lm], 1))
             rhs = -(Q1.transpose(0, 2, 1) @ np.concatenate([b[..., None], zeros], 1))
@@ -854,7 +845,7 @@ class _NumpySolver:
             hit = (diag == block[:, None]) & blocked[:, None]
             state = np.where(hit, np.where(q < 0, -1, 1), state)
             grad = g0 + (H @ delta[..., None])[..., 0]
-            wrong = state * (GC @ grad[..., None])[..., 0]  # > 0: wrongly signed
+            wrong = np.zeros((batch, 2 * n), dtype=dt) if GC is None else state * GC(grad)  # > 0: wrongly signed
             drop = wrong.argmax(1)
             worst = wrong[np.arange(batch), drop]
             check = ~blocked & ~done
@@ -864,6 +855,33 @@ class _NumpySolver:
             if done.all():
                 break
         return self.project(U + delta.reshape(U.shape), u_prev) - U
+
+    def _working_set(self, work: np.ndarray, target: np.ndarray):
+        """The working rows' system ``C_W C_Wᵀ X = [C_W, bounds]``, on the working rows only (gathered first,
+        padded to the largest working set of the batch with decoupled unit rows): the multipliers' map
+        ``grad ↦ (C_W C_Wᵀ)⁻¹ C_W grad`` scattered to all ``2n`` rows, the null-space projector ``P`` of
+        ``C_W`` and the particular step ``δ_p`` with ``C_W δ_p`` = the bounds."""
+        batch, n = work.shape[0], self.C.shape[1]
+        size = int(work.sum(1).max())
+        order = np.argsort(~work, axis=1, kind="stable")[:, :size]  # (B, w): the working rows first
+        valid = np.take_along_axis(work, order, 1).astype(self.dtype)
+        Cw = self.C[order] * valid[..., None]  # (B, w, n); padding rows 0
+        G = self.CCt[order[:, :, None], order[:, None, :]] * (valid[:, :, None] * valid[:, None, :])
+        pad = np.arange(size)
+        G[:, pad, pad] += 1.0 - valid
+        t = np.take_along_axis(target, order, 1) * valid
+        X = np.linalg.solve(G, np.concatenate([Cw, t[..., None]], -1))  # (B, w, n + 1)
+        CwT = Cw.transpose(0, 2, 1)
+        P = self.eye - CwT @ X[..., :n]
+        dp = (CwT @ X[..., n:])[..., 0]
+        rows = np.arange(batch)[:, None]
+
+        def multipliers(grad: np.ndarray) -> np.ndarray:
+            out = np.zeros((batch, 2 * n), dtype=grad.dtype)
+            out[rows, order] = (X[..., :n] @ grad[..., None])[..., 0] * valid
+            return out
+
+        return multipliers, P, dp
 
     def _free_step(self, H, g0, lo, hi, rel):
         """``δ = −H⁻¹g₀``, the damped Gauss–Newton step with no limit working, if no limit blocks it in any
