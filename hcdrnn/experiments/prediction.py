@@ -64,8 +64,10 @@ def load_zoo(checkpoint_dir: str | Path, names=ZOO) -> tuple[dict[str, Trained],
 
 @torch.no_grad()
 def step_mse(model: torch.nn.Module, records: list[TrajectoryRecord]) -> torch.Tensor:
-    """MSE per prediction step ``(H_p,)``, averaged over outputs, fresh state per trajectory."""
-    return evaluate(model, trajectory_windows(records, model)).mean(-1)
+    """MSE per prediction step ``(H_p,)``, averaged over outputs, fresh state per trajectory; the
+    trajectories run as one padded batch (the MSE of one run per trajectory, to rounding)."""
+    windows = trajectory_windows(records, model)
+    return evaluate(model, windows, streams=len(windows)).mean(-1)
 
 
 def stored_or_fresh(trained: Trained, dataset: Dataset, split: str) -> torch.Tensor:
