@@ -223,8 +223,9 @@ class ArrayPredictor(_HistoryPredictor):
             return None
         if lin.version != self._array_version():  # the array was modified in place since: rebuild
             lin = self._sensitivity = ArrayLinearisation(self.array, self.hp)
-        ctx = cached(self, (lin, *context_key(self.pose_hist, self.force_hist, self.state)),
-                     lambda: lin.context(self.pose_hist, self.force_hist, self.state))
+        terms = cached(self, (lin, *context_key(self.state)), lambda: lin.state_terms(self.state), slot="_state_terms")
+        ctx = cached(self, (lin, terms, *context_key(self.pose_hist, self.force_hist)),
+                     lambda: lin.context(self.pose_hist, self.force_hist, terms))
         return functools.partial(lin, ctx)
 
     def _array_version(self) -> tuple[int, ...]:

@@ -143,28 +143,35 @@ class ArrayLinearisation:
         return member.w_in, member.b_hidden
 
     # ------------------------------------------------------------------ context
-    def context(self, pose_hist: Tensor, force_hist: Tensor, state: Any) -> dict[str, np.ndarray]:
-        """NumPy constants of one solve: the normalised history part of ``Z`` and the members' state terms."""
-        ph, fh = _np(pose_hist), _np(force_hist)
-        y = (ph[..., ph.shape[-2] - self.n_y :, :] - self.pose_mean) / self.pose_scale  # (B, n_y, 6)
-        u = (fh[..., fh.shape[-2] - (self.n_u - 1) :, :] - self.force_mean) / self.force_scale
-        hist = np.concatenate([y.reshape(*y.shape[:-2], -1), u.reshape(*u.shape[:-2], -1)], -1)
-        base = hist @ self.hist_rows + self.hist_bias  # (B, hp·(6K + 6)): history and bias terms
-        out = {"base": base}
+    def state_terms(self, state: Any) -> dict[str, np.ndarray]:
+        """NumPy constants of the members' recurrent state (for DRNN/HCDRNN the context term
+        ``Σ_k (W^D − aZ) γ(t−k)``, a constant offset of the drive; for the GRU its hidden state); they change
+        only with the state, so a predictor that plans from a fixed state builds them once."""
         levels = state[: self.hp]
-        if self.kind == "drnn":  # the context term Σ_k (W^D − aZ) γ(t−k): a constant offset of the drive
+        if self.kind == "drnn":
             weight = self.w_ctx  # (G, n, v)
             if self.chaos is not None:  # HCDRNN: W^D − a·Z(t)
                 z = _np(torch.cat([level.z for level in levels], -2))  # (B, G, n)
                 weight = weight - (self.chaos[:, None] * z)[..., None]
             context = _np(torch.cat([level.context for level in levels], -3))  # (B, G, n, v)
-            drive = (weight * context).sum(-1).reshape(*base.shape[:-1], self.hp, 6 * self.K)
-            folded = base.reshape(*base.shape[:-1], self.hp, 6 * self.K + 6).copy()
-            folded[..., : 6 * self.K] += drive
-            out["base"] = folded.reshape(base.shape)
-        elif self.kind == "gru":
-            h = torch.cat([s.hidden for s in levels], -2)  # (B, G, h)
-            out["h"] = _np(h)
+            drive = (weight * context).sum(-1).reshape(*context.shape[:-3], self.hp, 6 * self.K)
+            offset = np.zeros((*drive.shape[:-1], 6 * self.K + 6), dtype=drive.dtype)
+            offset[..., : 6 * self.K] = drive
+            return {"offset": offset.reshape(*drive.shape[:-2], -1)}  # (B, hp·(6K + 6)), 0 on the affine rows
+        if self.kind == "gru":
+            return {"h": _np(torch.cat([level.hidden for level in levels], -2))}  # (B, G, h)
+        return {}
+
+    def context(self, pose_hist: Tensor, force_hist: Tensor, terms: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """NumPy constants of one solve: the history and bias part of every level's ``R_k Z`` (with the
+        state's drive offset of :meth:`state_terms` ``terms``) and the other state terms."""
+        ph, fh = _np(pose_hist), _np(force_hist)
+        y = (ph[..., ph.shape[-2] - self.n_y :, :] - self.pose_mean) / self.pose_scale  # (B, n_y, 6)
+        u = (fh[..., fh.shape[-2] - (self.n_u - 1) :, :] - self.force_mean) / self.force_scale
+        hist = np.concatenate([y.reshape(*y.shape[:-2], -1), u.reshape(*u.shape[:-2], -1)], -1)
+        base = hist @ self.hist_rows + self.hist_bias  # (B, hp·(6K + 6))
+        out = {key: value for key, value in terms.items() if key != "offset"}
+        out["base"] = base + terms["offset"] if "offset" in terms else base
         return out
 
     # ------------------------------------------------------------------ evaluation
