@@ -939,9 +939,10 @@ class _NumpySolver:
                 if (accepted | done).all():
                     break
             stalled = ~accepted & ~done & ok
-            res = r + (A @ delta.reshape(batch, n)[..., None])[..., 0]
-            tiny = np.abs(cost0 - np.einsum("bi,bi->b", res, res)) <= p.tol * (1 + cost0)
-            converged = converged | step_converged | (stalled & tiny)
+            converged = converged | step_converged
+            if stalled.any():  # no decrease: converged where the model predicts none either
+                res = r + (A @ delta.reshape(batch, n)[..., None])[..., 0]
+                converged |= stalled & (np.abs(cost0 - np.einsum("bi,bi->b", res, res)) <= p.tol * (1 + cost0))
             finished = converged | ~ok | stalled
             U, Y, J = U_new, Y_new, J_new
             if finished.all():
