@@ -33,8 +33,8 @@ test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
 
 # The CPU kernels the dataset is computed with are pinned (ATen's vector code, MKL's code path): by
-# default both follow the instruction set of the machine, and an AVX-512 machine generates a dataset
-# that differs in the last bits from an AVX2 one (another fingerprint; docs/reliability.md).
+# default both follow the instruction set of the machine. The pins do not make an Intel and an AMD
+# machine agree: each generates its own last bits (another fingerprint; docs/reliability.md).
 REPRODUCIBLE := ATEN_CPU_CAPABILITY=avx2 MKL_CBWR=AVX2
 
 data/stewart.h5: $(STAMP)
