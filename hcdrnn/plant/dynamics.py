@@ -25,18 +25,15 @@ import torch
 from hcdrnn.errors import ConfigError
 from hcdrnn.shapes import broadcast_shapes
 from hcdrnn.plant.kinematics import (
-    Vec,
-    _add,
     _cross,
     _dot,
     _Geometry,
     _geometry,
     _matvec,
+    _matvec_t,
     _rotation,
     _rows,
-    _scale,
-    _split,
-    _transpose,
+    _sum3,
     _twist_jacobian,
     _unrows,
     angular_motion,
@@ -49,14 +46,6 @@ from hcdrnn.plant.kinematics import (
 from hcdrnn.plant.params import PlantBatch, PlantTensors, StewartParams
 
 
-def _inertia_entries(pt: PlantTensors):
-    """The platform inertia as a 3×3 nested sequence for :func:`_matvec`: Python floats for one plant,
-    (1, B) tensors for a :class:`PlantBatch` (``inertia`` (B, 3, 3))."""
-    if pt.inertia_float is not None:
-        return pt.inertia_float
-    return pt.inertia.permute(1, 2, 0).unsqueeze(2)  # [i][j] -> (1, B)
-
-
 def _check_rows(pt: PlantTensors, batch: int) -> None:
     """A :class:`PlantBatch` must have one plant per (flattened) batch row."""
     if type(pt.m) is not float and pt.m.shape[-1] != batch:
@@ -64,54 +53,55 @@ def _check_rows(pt: PlantTensors, batch: int) -> None:
                           f"got {batch} rows")
 
 
-def _wrench(geo: _Geometry, pt: PlantTensors, v: Vec, omega: Vec, acc: Vec, alpha: Vec) -> torch.Tensor:
+def _wrench(geo: _Geometry, pt: PlantTensors, v, omega, acc, alpha) -> torch.Tensor:
     """Inertia-and-gravity wrench ``W`` (6, B) of all 13 bodies on the platform twist.
 
     ``v``, ``omega``, ``acc``, ``alpha``: the platform origin's velocity, angular velocity,
-    acceleration and angular acceleration (components of shape (1, B)).
+    acceleration and angular acceleration (3, 1, B).
     """
-    g = pt.g_float
+    g = pt.g_col
+    # Accelerations of the platform joints and the COM (geo.points) from the platform's motion.
+    omega_x_points = _cross(omega, geo.points)
+    a_points = acc + 0.0 + _cross(alpha, geo.points) + _cross(omega, omega_x_points)
     # Platform: force at the COM; moment about the COM from body-frame inertia, moved to the origin.
-    r = _matvec(geo.R, pt.c_float)
-    a_com = _add(acc, _cross(alpha, r), _cross(omega, _cross(omega, r)))
-    force = tuple(pt.m * (a_com[k] - g[k]) for k in range(3))
-    inertia = _inertia_entries(pt)
-    w_body, a_body = _matvec(_transpose(geo.R), omega), _matvec(_transpose(geo.R), alpha)
-    n_body = _add(_matvec(inertia, a_body), _cross(w_body, _matvec(inertia, w_body)))
-    moment = _add(_matvec(geo.R, n_body), _cross(r, force))
+    r, inertia = geo.r, pt.inertia_cols
+    force = pt.m * (a_points[:, 6:] - g)
+    body = _matvec_t(geo.R, torch.cat((omega, alpha), 1))  # (3, 2, B): ω and α in the platform frame
+    i_body = _matvec(inertia, body)
+    n_body = i_body[:, 1:] + 0.0 + _cross(body[:, :1], i_body[:, :1])
+    moment = _matvec(geo.R, n_body) + 0.0 + _cross(r, force)
 
     # Legs: platform-joint motion, the leg's angular motion, then both parts' COM accelerations.
-    s, inv_l = geo.s, geo.inv_length
-    v_joint = _add(v, _cross(omega, geo.rb))
+    s, inv_l, rb = geo.s, geo.inv_length, geo.rb
+    v_joint = v + 0.0 + omega_x_points[:, :6]
+    a_joint = a_points[:, :6]
     rate = _dot(s, v_joint)
-    w_leg = _scale(_cross(s, v_joint), inv_l)
-    a_joint = _add(acc, _cross(alpha, geo.rb), _cross(omega, _cross(omega, geo.rb)))
-    alpha_leg = tuple((c - 2.0 * rate * w) * inv_l for c, w in zip(_cross(s, a_joint), w_leg))
+    w_leg = _cross(s, v_joint) * inv_l
+    alpha_leg = (_cross(s, a_joint) - 2.0 * rate * w_leg) * inv_l
     w2 = _dot(w_leg, w_leg)
-    tangential = tuple(t - w2 * sk for t, sk in zip(_cross(alpha_leg, s), s))  # accel. at unit distance
-    f1 = tuple(pt.m1 * (pt.e1 * t - gk) for t, gk in zip(tangential, g))
-    f2 = tuple(pt.m2 * (aj - pt.e2 * t - gk) for aj, t, gk in zip(a_joint, tangential, g))
+    tangential = _cross(alpha_leg, s) - w2 * s  # accel. at unit distance
+    f1 = pt.m1 * (pt.e1 * tangential - g)
+    f2 = pt.m2 * (a_joint - pt.e2 * tangential - g)
     # Map both parts' loads onto the joint velocity v_B (virtual work). The leg's moment is I_t α_leg:
     # α_leg and ω_leg are perpendicular to the leg, so the axial inertia and ω × Iω drop out.
     k1, k2 = pt.e1 * inv_l, pt.e2 * inv_l
-    radial = tuple(k1 * a - k2 * b for a, b in zip(f1, f2))
+    radial = k1 * f1 - k2 * f2
     along = _dot(s, radial)
-    spin = _cross(_scale(alpha_leg, pt.it * inv_l), s)
-    f_joint = tuple(f2[k] + radial[k] - along * s[k] + spin[k] for k in range(3))  # (6, B) each
-    force = tuple(force[k] + f_joint[k].sum(0, keepdim=True) for k in range(3))
-    moment = tuple(moment[k] + m.sum(0, keepdim=True) for k, m in enumerate(_cross(geo.rb, f_joint)))
-    return torch.cat((*force, *moment), dim=0)
+    spin = _cross(alpha_leg * (pt.it * inv_l), s)
+    f_joint = f2 + radial - along * s + spin  # (3, 6, B)
+    legs = torch.cat((f_joint, _cross(rb, f_joint))).sum(1, keepdim=True)  # (6, 1, B)
+    return (torch.cat((force, moment)) + legs)[:, 0]
 
 
 def _platform_motion(q, qd, qdd=None):
-    """Components (1, B) of velocity, angular velocity, acceleration and angular acceleration.
+    """Velocity, angular velocity, acceleration and angular acceleration (each (3, 1, B)).
 
     ``q``, ``qd``, ``qdd`` are batch-last (6, B). Without ``qdd`` the accelerations returned are
     the velocity-product part: zero linear acceleration and ``α = Ė η̇``.
     """
     omega, alpha = angular_motion(q[3:].T, qd[3:].T, None if qdd is None else qdd[3:].T)
-    acc = (torch.zeros_like(q[:1]),) * 3 if qdd is None else _split(qdd, 0)
-    return _split(qd, 0), _split(omega.T, 0), acc, _split(alpha.T, 0)
+    acc = torch.zeros_like(q[:3, None]) if qdd is None else qdd[:3, None]
+    return qd[:3, None], omega.T[:, None], acc, alpha.T[:, None]
 
 
 def inverse_dynamics(
@@ -147,10 +137,11 @@ def inverse_dynamics(
     return forces.reshape(*shape, 6)
 
 
-def _skew(v: Vec) -> list[list]:
-    """``[v]×`` as a nested list of (1, B) entries."""
-    z = torch.zeros_like(v[0])
-    return [[z, -v[2], v[1]], [v[2], z, -v[0]], [-v[1], v[0], z]]
+def _skew(v: torch.Tensor) -> list[list]:
+    """``[v]×`` of ``v`` (3, 1, B) as a nested list of (1, B) entries."""
+    v0, v1, v2 = v.unbind(0)
+    z = torch.zeros_like(v0)
+    return [[z, -v2, v1], [v2, z, -v0], [-v1, v0, z]]
 
 
 def _task_mass_matrix(geo: _Geometry, pt: PlantTensors, jx: torch.Tensor) -> torch.Tensor:
@@ -165,13 +156,14 @@ def _task_mass_matrix(geo: _Geometry, pt: PlantTensors, jx: torch.Tensor) -> tor
     k1, k2 = pt.e1 * inv_l, pt.e2 * inv_l
     beta = pt.m1 * k1**2 + pt.m2 * (k2**2 - 2.0 * k2) + pt.it * inv_l**2  # (6, B)
     alpha = pt.m2 + beta
-    r = _matvec(geo.R, pt.c_float)
+    rb, r = geo.rb, geo.r
     # Σ weight · GᵀG over the legs (weight α_i at R b_i) and the platform (weight m at r).
     s0 = alpha.sum(0, keepdim=True) + pt.m  # (1, B)
-    s1 = [(alpha * geo.rb[k]).sum(0, keepdim=True) + pt.m * r[k] for k in range(3)]
-    rr = [[(alpha * geo.rb[i] * geo.rb[j]).sum(0, keepdim=True) + pt.m * r[i] * r[j] for j in range(3)]
-          for i in range(3)]
-    trace = rr[0][0] + rr[1][1] + rr[2][2]
+    arb = alpha * rb  # (3, 6, B)
+    s1 = arb.sum(1, keepdim=True) + pt.m * r  # (3, 1, B)
+    rr = (arb[:, None] * rb[None]).sum(2, keepdim=True) + pt.m * r[:, None] * r[None]  # (3, 3, 1, B)
+    trace = rr[0, 0] + rr[1, 1] + rr[2, 2]
+    rr = [list(row.unbind(0)) for row in rr.unbind(0)]
     zero = torch.zeros_like(s0)
     top = [[s0 if i == j else zero for j in range(3)] + [-e for e in row] for i, row in enumerate(_skew(s1))]
     bottom = [row + [(trace if i == j else zero) - rr[i][j] for j in range(3)] for i, row in enumerate(_skew(s1))]
@@ -232,22 +224,21 @@ def energy(q: torch.Tensor, qd: torch.Tensor, params: StewartParams | PlantBatch
     _check_rows(pt, q.shape[1])
     geo = _geometry(q, pt)
     v, omega, _, _ = _platform_motion(q, qd)
-    g = pt.g_float
-    r = _matvec(geo.R, pt.c_float)
-    v_com = _add(v, _cross(omega, r))
-    w_body = _matvec(_transpose(geo.R), omega)
-    kinetic = 0.5 * pt.m * _dot(v_com, v_com) + 0.5 * _dot(w_body, _matvec(_inertia_entries(pt), w_body))
-    potential = -pt.m * _dot(g, _add(_split(q, 0), r))
+    g, r = pt.g_col, geo.r
+    v_com = v + 0.0 + _cross(omega, r)
+    w_body = _matvec_t(geo.R, omega)
+    kinetic = 0.5 * pt.m * _dot(v_com, v_com) + 0.5 * _dot(w_body, _matvec(pt.inertia_cols, w_body))
+    potential = -pt.m * _dot(g, q[:3, None] + 0.0 + r)
     # Legs: ṡ = ω_leg × s, cylinder COM at a + e1 s, piston COM at B − e2 s.
     s = geo.s
-    v_joint = _add(v, _cross(omega, geo.rb))
-    w_leg = _scale(_cross(s, v_joint), geo.inv_length)
+    v_joint = v + 0.0 + _cross(omega, geo.rb)
+    w_leg = _cross(s, v_joint) * geo.inv_length
     s_dot = _cross(w_leg, s)
-    v1, v2 = _scale(s_dot, pt.e1), tuple(vj - pt.e2 * sd for vj, sd in zip(v_joint, s_dot))
+    v1, v2 = s_dot * pt.e1, v_joint - pt.e2 * s_dot
     legs = 0.5 * (pt.m1 * _dot(v1, v1) + pt.m2 * _dot(v2, v2) + pt.it * _dot(w_leg, w_leg))
-    joint = _add(_split(q, 0), geo.rb)
-    pos1 = tuple(pt.a[:, k : k + 1] + pt.e1 * s[k] for k in range(3))
-    pos2 = tuple(joint[k] - pt.e2 * s[k] for k in range(3))
+    joint = q[:3, None] + 0.0 + geo.rb
+    pos1 = pt.a_cols + pt.e1 * s
+    pos2 = joint - pt.e2 * s
     legs_pe = -(pt.m1 * _dot(g, pos1) + pt.m2 * _dot(g, pos2))
     kinetic = kinetic + legs.sum(0, keepdim=True)
     potential = potential + legs_pe.sum(0, keepdim=True)

@@ -84,36 +84,41 @@ def euler_accel_from_angular(euler: torch.Tensor, alpha_minus_edot: torch.Tensor
     return torch.stack((roll_dd, pitch_dd, yaw_dd), dim=-1)
 
 
-# ---------------------------------------------------------------- component form (the hot path)
+# ---------------------------------------------------------------- stacked form (the hot path)
 # On the CPU, PyTorch is slow at reductions over a trailing dimension of size 3 and at broadcasting
-# along the innermost dimension. The dynamics therefore work "batch-last" on vector components:
-# tuples of three tensors of shape (1, B) for the platform and (6, B) for the legs.
-Vec = tuple  # three tensors: the x, y and z components of a vector field
+# along the innermost dimension. The dynamics therefore work "batch-last" on vector fields stacked
+# component first: tensors (3, N, B) with N = 1 for the platform and N = 6 for the legs. Every
+# helper evaluates the same expression, in the same order, as the formula on separate components,
+# so the results are the same to the bit; a reduction over the legs is ``sum(1)`` of (3, 6, B),
+# which adds in the order of ``sum(0)`` of each (6, B) component.
 
 
-def _cross(u: Vec, v: Vec) -> Vec:
-    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+def _cross(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``u × v`` of (3, ...) vector fields (broadcasting)."""
+    u0, u1, u2 = u.unbind(0)
+    v0, v1, v2 = v.unbind(0)
+    return torch.stack((u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0))
 
 
-def _dot(u: Vec, v: Vec) -> torch.Tensor:
-    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+def _sum3(p: torch.Tensor, dim: int = 0) -> torch.Tensor:
+    """``(p_0 + p_1) + p_2`` along ``dim`` (size 3), dropping it."""
+    a, b, c = p.unbind(dim)
+    return a + b + c
 
 
-def _add(*vs: Vec) -> Vec:
-    return tuple(sum(c) for c in zip(*vs))
+def _dot(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``u_0 v_0 + u_1 v_1 + u_2 v_2`` of (3, ...) vector fields; (...)."""
+    return _sum3(u * v)
 
 
-def _scale(u: Vec, k) -> Vec:
-    return (u[0] * k, u[1] * k, u[2] * k)
+def _matvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``m v`` with ``m`` (3, 3, ...) indexed [i, j] and ``v`` (3, ...); (3, ...)."""
+    return _sum3(m * v[None], 1)
 
 
-def _matvec(m, v: Vec) -> Vec:
-    """``m @ v`` with ``m`` a 3×3 nested tuple of (broadcastable) entries."""
-    return tuple(m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2] for i in range(3))
-
-
-def _transpose(m):
-    return tuple(tuple(m[j][i] for j in range(3)) for i in range(3))
+def _matvec_t(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``mᵀ v`` with ``m`` (3, 3, ...) indexed [i, j] and ``v`` (3, ...); (3, ...)."""
+    return _sum3(m * v[:, None])
 
 
 def _rows(x: torch.Tensor) -> torch.Tensor:
@@ -126,46 +131,55 @@ def _unrows(x: torch.Tensor, batch_shape: torch.Size) -> torch.Tensor:
     return x.T.reshape(*batch_shape, x.shape[0])
 
 
-def _split(x: torch.Tensor, start: int) -> Vec:
-    """Rows ``start … start+2`` of ``x`` (d, B) as (1, B) views."""
-    return tuple(x[k : k + 1] for k in range(start, start + 3))
-
-
 class _Geometry(NamedTuple):
-    """Leg geometry as components: the fast internal form of :class:`LegGeometry`."""
+    """Leg geometry as stacked vector fields: the fast internal form of :class:`LegGeometry`."""
 
-    R: tuple  # 3×3 nested tuple of (1, B) entries
-    rb: Vec  # R b_i, components (6, B)
-    s: Vec  # unit leg vectors, components (6, B)
+    R: torch.Tensor  # (3, 3, 1, B) indexed [i, j]
+    points: torch.Tensor  # (3, 7, B): R b_1 … R b_6 and the COM offset R c
+    s: torch.Tensor  # (3, 6, B) unit leg vectors
     length: torch.Tensor  # (6, B)
     inv_length: torch.Tensor  # (6, B)
 
+    @property
+    def rb(self) -> torch.Tensor:
+        """Platform joints relative to the platform origin, base frame (3, 6, B)."""
+        return self.points[:, :6]
 
-def _geometry(q: torch.Tensor, pt: PlantTensors) -> _Geometry:
-    """Leg geometry of poses ``q`` given batch-last, (6, B)."""
-    roll, pitch, yaw = _split(q, 3)
-    cr, sr, cp, sp, cy, sy = (f(a) for a in (roll, pitch, yaw) for f in (torch.cos, torch.sin))
-    R = (
+    @property
+    def r(self) -> torch.Tensor:
+        """The platform COM relative to its origin, base frame (3, 1, B)."""
+        return self.points[:, 6:]
+
+
+def _rotation_entries(q: torch.Tensor) -> torch.Tensor:
+    """``R`` (3, 3, 1, B) of poses ``q`` given batch-last (6, B)."""
+    (cr, cp, cy), (sr, sp, sy) = torch.cos(q[3:6]).unbind(0), torch.sin(q[3:6]).unbind(0)
+    rows = (
         (cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
         (sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
         (-sp, cp * sr, cp * cr),
     )
-    rb = _matvec(R, tuple(pt.b[:, j : j + 1] for j in range(3)))  # (6, 1) columns of b
-    p = _split(q, 0)
-    leg = tuple(p[k] + rb[k] - pt.a[:, k : k + 1] for k in range(3))
+    return torch.stack([e for row in rows for e in row]).reshape(3, 3, 1, -1)
+
+
+def _geometry(q: torch.Tensor, pt: PlantTensors) -> _Geometry:
+    """Leg geometry of poses ``q`` given batch-last, (6, B)."""
+    R = _rotation_entries(q)
+    points = _matvec(R, pt.joints[0])  # (3, 7, B)
+    leg = q[0:3, None] + points[:, :6] - pt.a_cols
     length = torch.sqrt(_dot(leg, leg))
     inv = 1.0 / length
-    return _Geometry(R, rb, _scale(leg, inv), length, inv)
+    return _Geometry(R, points, leg * inv, length, inv)
 
 
 def _twist_jacobian(geo: _Geometry) -> torch.Tensor:
     """``J_x`` (B, 6, 6): row i is ``[s_iᵀ, (R b_i × s_i)ᵀ]``."""
-    return torch.stack((*geo.s, *_cross(geo.rb, geo.s)), dim=-1).transpose(0, 1)
+    return torch.cat((geo.s, _cross(geo.rb, geo.s))).permute(2, 1, 0)
 
 
 def _rotation(geo: _Geometry) -> torch.Tensor:
-    """The rotation matrices (B, 3, 3) from the component form."""
-    return torch.cat([e for row in geo.R for e in row], 0).T.reshape(-1, 3, 3)
+    """The rotation matrices (B, 3, 3) from the stacked form."""
+    return geo.R.reshape(9, -1).T.reshape(-1, 3, 3)
 
 
 class LegGeometry(NamedTuple):
@@ -181,7 +195,7 @@ def leg_geometry(q: torch.Tensor, pt: PlantTensors) -> LegGeometry:
     """Inverse kinematics with the intermediate quantities, as (..., 6, 3) tensors."""
     geo = _geometry(_rows(q), pt)
     shape = q.shape[:-1]
-    vec = lambda v: torch.stack([_unrows(c, shape) for c in v], -1)  # noqa: E731
+    vec = lambda v: v.permute(2, 1, 0).reshape(*shape, 6, 3)  # noqa: E731
     return LegGeometry(_rotation(geo).reshape(*shape, 3, 3), vec(geo.rb), _unrows(geo.length, shape), vec(geo.s))
 
 

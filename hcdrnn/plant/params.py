@@ -62,6 +62,11 @@ class PlantTensors(NamedTuple):
     c_float: tuple[float, ...] = ()
     g_float: tuple[float, ...] = ()
     inertia_float: tuple[tuple[float, ...], ...] | None = None  # None for a PlantBatch (per-row inertia)
+    # the same values laid out for the dynamics' stacked (3, N, B) vector fields:
+    joints: torch.Tensor | None = None  # (1, 3, 7, 1): columns b_1 … b_6 and c, indexed [_, j, point, _]
+    a_cols: torch.Tensor | None = None  # (3, 6, 1) base joints, component first
+    g_col: torch.Tensor | None = None  # (3, 1, 1) gravity
+    inertia_cols: torch.Tensor | None = None  # (3, 3, 1, 1) platform inertia [i, j]; (3, 3, 1, B) for a PlantBatch
 
 
 def _shape_of(value: Any) -> tuple[int, ...]:
@@ -199,7 +204,10 @@ class StewartParams:
             )
             pt = self._cache[key]
             self._cache[key] = pt._replace(c_float=tuple(pt.c.tolist()), g_float=tuple(pt.g.tolist()),
-                                           inertia_float=tuple(map(tuple, pt.inertia.tolist())))
+                                           inertia_float=tuple(map(tuple, pt.inertia.tolist())),
+                                           joints=torch.cat((pt.b, pt.c[None])).T[None, :, :, None],
+                                           a_cols=pt.a.T[:, :, None].contiguous(), g_col=pt.g[:, None, None],
+                                           inertia_cols=pt.inertia[:, :, None, None])
         return self._cache[key]
 
     def replace(self, **changes: Any) -> "StewartParams":
@@ -303,6 +311,7 @@ class PlantBatch:
                 m=self.platform_mass.to(dtype=dtype, device=device).reshape(1, -1),
                 inertia=self.platform_inertia.to(dtype=dtype, device=device),
                 inertia_float=None,
+                inertia_cols=self.platform_inertia.to(dtype=dtype, device=device).permute(1, 2, 0)[:, :, None],
             )
         return self._cache[key]
 
