@@ -321,3 +321,23 @@ def test_broadcast_shapes_rejects_what_torch_rejects():
         torch.broadcast_shapes((2, 6), (3, 6))
     with pytest.raises(RuntimeError, match="cannot be broadcast"):
         broadcast_shapes((2, 6), (3, 6))
+
+
+@pytest.mark.parametrize("batch", [1, 7, 43, 256])
+def test_stacked_helpers_equal_the_component_formulas_to_the_bit(batch):
+    """The dynamics' (3, N, B) helpers round as the formulas on separate (N, B) components do: the
+    cross and dot products, the 3×3 products, and a leg sum ``sum(1)`` as ``sum(0)`` of each component."""
+    from hcdrnn.plant.kinematics import _cross, _dot, _matvec, _matvec_t
+
+    g = torch.Generator().manual_seed(batch)
+    u, v = (torch.randn(3, 6, batch, generator=g, dtype=DT) * 10 ** torch.randn(3, 6, batch, generator=g, dtype=DT)
+            for _ in range(2))
+    m = torch.randn(3, 3, 1, batch, generator=g, dtype=DT)
+    (u0, u1, u2), (v0, v1, v2) = u.unbind(0), v.unbind(0)
+    same = lambda a, b: torch.equal(a.view(torch.int64), b.view(torch.int64))  # noqa: E731
+    assert same(_cross(u, v), torch.stack((u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0)))
+    assert same(_dot(u, v), u0 * v0 + u1 * v1 + u2 * v2)
+    assert same(_matvec(m, u), torch.stack([m[i, 0] * u0 + m[i, 1] * u1 + m[i, 2] * u2 for i in range(3)]))
+    assert same(_matvec_t(m, u), torch.stack([m[0, i] * u0 + m[1, i] * u1 + m[2, i] * u2 for i in range(3)]))
+    assert same(u.sum(1, keepdim=True), torch.stack([c.contiguous().sum(0, keepdim=True) for c in u.unbind(0)]))
+    assert torch.allclose(_cross(u, v), torch.linalg.cross(u, v, dim=0))

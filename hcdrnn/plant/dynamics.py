@@ -12,10 +12,11 @@ twist Jacobian of the legs, ``F`` the actuator forces and ``d`` external forces 
 Inverse dynamics solves it for ``F``; forward dynamics for ``[p̈; α]``, then ``η̈`` from
 ``α = E η̈ + Ė η̇``. ``docs/plant.md`` has the derivation.
 
-Implementation note: the hot path works batch-last on vector *components* (tuples of three
-tensors of shape (1, B) for the platform and (6, B) for the legs) rather than on (..., 6, 3)
-tensors: PyTorch on the CPU is slow at reductions over a trailing dimension of size 3 and at
-broadcasting along the innermost dimension (``bench/bench_plant.py`` measures the result).
+Implementation note: the hot path works batch-last on vector fields stacked component first,
+(3, 1, B) for the platform and (3, 6, B) for the legs, rather than on (..., 6, 3) tensors: PyTorch
+on the CPU is slow at reductions over a trailing dimension of size 3 and at broadcasting along the
+innermost dimension (``bench/bench_plant.py`` measures the result). Each stacked expression rounds
+as the same formula on separate components does (``kinematics._cross`` and its neighbours).
 """
 
 from __future__ import annotations
