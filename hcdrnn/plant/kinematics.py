@@ -165,7 +165,7 @@ def _rotation_entries(q: torch.Tensor) -> torch.Tensor:
 def _geometry(q: torch.Tensor, pt: PlantTensors) -> _Geometry:
     """Leg geometry of poses ``q`` given batch-last, (6, B)."""
     R = _rotation_entries(q)
-    points = _matvec(R, pt.joints[0])  # (3, 7, B)
+    points = _matvec(R, pt.joints)  # (3, 7, B)
     leg = q[0:3, None] + points[:, :6] - pt.a_cols
     length = torch.sqrt(_dot(leg, leg))
     inv = 1.0 / length

@@ -57,13 +57,8 @@ class PlantTensors(NamedTuple):
     it: float  # transverse inertia of both leg parts together, about their own COMs
     ia: float  # axial inertia of both leg parts together
     g: torch.Tensor  # (3,) gravity
-    # the same values as Python floats (rounded to ``dtype``), for the dynamics' component arithmetic:
-    # a ``.tolist()`` inside the dynamics would cost a sync per call and break ``torch.compile`` graphs
-    c_float: tuple[float, ...] = ()
-    g_float: tuple[float, ...] = ()
-    inertia_float: tuple[tuple[float, ...], ...] | None = None  # None for a PlantBatch (per-row inertia)
     # the same values laid out for the dynamics' stacked (3, N, B) vector fields:
-    joints: torch.Tensor | None = None  # (1, 3, 7, 1): columns b_1 … b_6 and c, indexed [_, j, point, _]
+    joints: torch.Tensor | None = None  # (3, 7, 1): columns b_1 … b_6 and c, indexed [j, point, _]
     a_cols: torch.Tensor | None = None  # (3, 6, 1) base joints, component first
     g_col: torch.Tensor | None = None  # (3, 1, 1) gravity
     inertia_cols: torch.Tensor | None = None  # (3, 3, 1, 1) platform inertia [i, j]; (3, 3, 1, B) for a PlantBatch
@@ -203,9 +198,7 @@ class StewartParams:
                 g=t(self.gravity),
             )
             pt = self._cache[key]
-            self._cache[key] = pt._replace(c_float=tuple(pt.c.tolist()), g_float=tuple(pt.g.tolist()),
-                                           inertia_float=tuple(map(tuple, pt.inertia.tolist())),
-                                           joints=torch.cat((pt.b, pt.c[None])).T[None, :, :, None],
+            self._cache[key] = pt._replace(joints=torch.cat((pt.b, pt.c[None])).T[:, :, None],
                                            a_cols=pt.a.T[:, :, None].contiguous(), g_col=pt.g[:, None, None],
                                            inertia_cols=pt.inertia[:, :, None, None])
         return self._cache[key]
@@ -310,7 +303,6 @@ class PlantBatch:
             self._cache[key] = base._replace(
                 m=self.platform_mass.to(dtype=dtype, device=device).reshape(1, -1),
                 inertia=self.platform_inertia.to(dtype=dtype, device=device),
-                inertia_float=None,
                 inertia_cols=self.platform_inertia.to(dtype=dtype, device=device).permute(1, 2, 0)[:, :, None],
             )
         return self._cache[key]
