@@ -341,3 +341,18 @@ def test_stacked_helpers_equal_the_component_formulas_to_the_bit(batch):
     assert same(_matvec_t(m, u), torch.stack([m[0, i] * u0 + m[1, i] * u1 + m[2, i] * u2 for i in range(3)]))
     assert same(u.sum(1, keepdim=True), torch.stack([c.contiguous().sum(0, keepdim=True) for c in u.unbind(0)]))
     assert torch.allclose(_cross(u, v), torch.linalg.cross(u, v, dim=0))
+
+
+@pytest.mark.parametrize("batch", [1, 7, 43, 256])
+def test_contract_rounds_as_the_batched_matmul(batch):
+    """``_contract`` of stacked (n, n, B) factors equals ``@`` on the (B, n, n) form to the bit."""
+    from hcdrnn.plant.dynamics import _contract
+
+    g = torch.Generator().manual_seed(batch)
+    a, b = (torch.randn(6, 6, batch, generator=g, dtype=DT) * 10 ** torch.randn(6, 6, batch, generator=g, dtype=DT)
+            for _ in range(2))
+    x = torch.randn(6, batch, generator=g, dtype=DT)
+    same = lambda u, v: torch.equal(u.contiguous().view(torch.int64), v.contiguous().view(torch.int64))  # noqa: E731
+    am, bm = a.permute(2, 0, 1), b.permute(2, 0, 1)  # (B, 6, 6) [i, k] and [k, j]
+    assert same(_contract(a[:, :, None], b[None], 1).permute(2, 0, 1), am @ bm)
+    assert same(_contract(a, x[None], 1).T, (am @ x.T[..., None])[..., 0])

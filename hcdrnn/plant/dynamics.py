@@ -138,20 +138,35 @@ def inverse_dynamics(
     return forces.reshape(*shape, 6)
 
 
-def _skew(v: torch.Tensor) -> list[list]:
-    """``[v]×`` of ``v`` (3, 1, B) as a nested list of (1, B) entries."""
-    v0, v1, v2 = v.unbind(0)
-    z = torch.zeros_like(v0)
-    return [[z, -v2, v1], [v2, z, -v0], [-v1, v0, z]]
+def _contract(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
+    """``Σ_k a_k b_k`` over ``dim`` (broadcasting), added in order from 0 as a batched matmul does.
+
+    ``torch.sum`` over a dimension may add in another order when the batch is small, so the terms
+    are added one at a time: the same bits as ``@`` on the (B, n, n) form.
+    """
+    terms = (a * b).unbind(dim)
+    acc = terms[0] + 0.0
+    for t in terms[1:]:
+        acc = acc + t
+    return acc
 
 
-def _task_mass_matrix(geo: _Geometry, pt: PlantTensors, jx: torch.Tensor) -> torch.Tensor:
+def _jacobian_cols(geo: _Geometry) -> torch.Tensor:
+    """``J_x`` stacked (6, 6, B), indexed [component, leg]: the transpose of :func:`_twist_jacobian`'s rows."""
+    return torch.cat((geo.s, _cross(geo.rb, geo.s)))
+
+
+# Entries of [v]× in row-major order, as rows of (0, v_0, v_1, v_2, −v_0, −v_1, −v_2).
+_SKEW_ROWS = (0, 6, 2, 3, 0, 4, 5, 1, 0)
+
+
+def _task_mass_matrix(geo: _Geometry, pt: PlantTensors, jcols: torch.Tensor) -> torch.Tensor:
     """``M_x`` (B, 6, 6): the inertia of all 13 bodies seen from the platform twist ``[ṗ; ω]``.
 
     Leg i seen from its joint velocity ``v_B = G x`` (``G = [I, −[R b]×]``) has inertia
-    ``α_i I − β_i s sᵀ``, so ``Gᵀ M_B G = α_i GᵀG − β_i j_i j_iᵀ`` with ``j_i`` the row of ``J_x``.
-    The platform's spatial inertia has the same ``GᵀG`` form with mass ``m`` at ``r = R c``, plus
-    its rotational inertia ``R I Rᵀ``.
+    ``α_i I − β_i s sᵀ``, so ``Gᵀ M_B G = α_i GᵀG − β_i j_i j_iᵀ`` with ``j_i`` the row of ``J_x``
+    (``jcols``, from :func:`_jacobian_cols`). The platform's spatial inertia has the same ``GᵀG``
+    form with mass ``m`` at ``r = R c``, plus its rotational inertia ``R I Rᵀ``.
     """
     inv_l = geo.inv_length
     k1, k2 = pt.e1 * inv_l, pt.e2 * inv_l
@@ -161,25 +176,25 @@ def _task_mass_matrix(geo: _Geometry, pt: PlantTensors, jx: torch.Tensor) -> tor
     # Σ weight · GᵀG over the legs (weight α_i at R b_i) and the platform (weight m at r).
     s0 = alpha.sum(0, keepdim=True) + pt.m  # (1, B)
     arb = alpha * rb  # (3, 6, B)
-    s1 = arb.sum(1, keepdim=True) + pt.m * r  # (3, 1, B)
-    rr = (arb[:, None] * rb[None]).sum(2, keepdim=True) + pt.m * r[:, None] * r[None]  # (3, 3, 1, B)
+    s1 = (arb.sum(1, keepdim=True) + pt.m * r)[:, 0]  # (3, B)
+    rr = (arb[:, None] * rb[None]).sum(2) + pt.m * r[:, None, 0] * r[None, :, 0]  # (3, 3, B)
     trace = rr[0, 0] + rr[1, 1] + rr[2, 2]
-    rr = [list(row.unbind(0)) for row in rr.unbind(0)]
-    zero = torch.zeros_like(s0)
-    top = [[s0 if i == j else zero for j in range(3)] + [-e for e in row] for i, row in enumerate(_skew(s1))]
-    bottom = [row + [(trace if i == j else zero) - rr[i][j] for j in range(3)] for i, row in enumerate(_skew(s1))]
-    entries = [e for row in top + bottom for e in row]
+    eye = torch.eye(3, dtype=torch.bool, device=s0.device)[:, :, None]
+    signed = torch.cat((torch.zeros_like(s0), s1, -s1))
+    skew = torch.cat([signed[k : k + 1] for k in _SKEW_ROWS]).reshape(3, 3, -1)  # [s1]×, +0.0 diagonal
     rot = _rotation(geo)
-    mx = torch.cat(entries, 0).T.reshape(-1, 6, 6)
-    mx[:, 3:, 3:] += rot @ pt.inertia @ rot.transpose(-1, -2)
-    return mx - (jx * beta.T[..., None]).transpose(-1, -2) @ jx
+    r_i = (rot @ pt.inertia).permute(1, 2, 0)  # (3, 3, B) [i, k]
+    rir = _contract(r_i[:, None], geo.R[None, :, :, 0], 2)  # R I Rᵀ
+    br = torch.where(eye, trace, 0.0) - rr + rir
+    mx = torch.cat((torch.cat((torch.where(eye, s0, 0.0), -skew), 1), torch.cat((skew, br), 1)))
+    return (mx - _contract((jcols * beta)[:, None], jcols[None], 2)).permute(2, 0, 1)
 
 
 def task_mass_matrix(q: torch.Tensor, params: StewartParams) -> torch.Tensor:
     """``M_x(q)`` (..., 6, 6), the mass matrix in platform-twist coordinates ``[ṗ; ω]``."""
     pt = params.tensors(q.dtype, q.device)
     geo = _geometry(_rows(q), pt)
-    return _task_mass_matrix(geo, pt, _twist_jacobian(geo)).reshape(*q.shape[:-1], 6, 6)
+    return _task_mass_matrix(geo, pt, _jacobian_cols(geo)).reshape(*q.shape[:-1], 6, 6)
 
 
 def forward_dynamics(
@@ -200,11 +215,11 @@ def forward_dynamics(
     pt = params.tensors(q.dtype, q.device)
     _check_rows(pt, qr.shape[1])
     geo = _geometry(qr, pt)
-    jx = _twist_jacobian(geo)
+    jcols = _jacobian_cols(geo)
     # With p̈ = 0 and η̈ = 0 (so α = Ė η̇): M_x [p̈; α − Ė η̇] = J_xᵀ (F + d) − w0.
-    w0 = _wrench(geo, pt, *_platform_motion(qr, qdr)).T  # (B, 6)
-    rhs = (jx.transpose(-1, -2) @ total.expand(*shape, 6).reshape(-1, 6, 1))[..., 0] - w0
-    acc = torch.linalg.solve(_task_mass_matrix(geo, pt, jx), rhs)
+    w0 = _wrench(geo, pt, *_platform_motion(qr, qdr))  # (6, B)
+    rhs = _contract(jcols, _rows(total.expand(*shape, 6))[None], 1) - w0
+    acc = torch.linalg.solve(_task_mass_matrix(geo, pt, jcols), rhs.T)
     out = torch.cat((acc[:, :3], euler_accel_from_angular(q_flat[:, 3:], acc[:, 3:])), dim=-1)
     return out.reshape(*shape, 6)
 
