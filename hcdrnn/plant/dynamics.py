@@ -62,33 +62,38 @@ def _wrench(geo: _Geometry, pt: PlantTensors, v, omega, acc, alpha) -> torch.Ten
     """
     g = pt.g_col
     # Accelerations of the platform joints and the COM (geo.points) from the platform's motion.
-    omega_x_points = _cross(omega, geo.points)
-    a_points = acc + 0.0 + _cross(alpha, geo.points) + _cross(omega, omega_x_points)
+    # Cross products that share a factor are taken together, stacked along dim 1.
+    motion = torch.cat((omega, alpha), 1)  # (3, 2, B)
+    omega_x_points, alpha_x_points = _cross(motion[:, :, None], geo.points[:, None]).unbind(1)
+    a_points = acc + 0.0 + alpha_x_points + _cross(omega, omega_x_points)
     # Platform: force at the COM; moment about the COM from body-frame inertia, moved to the origin.
     r, inertia = geo.r, pt.inertia_cols
     force = pt.m * (a_points[:, 6:] - g)
-    body = _matvec_t(geo.R, torch.cat((omega, alpha), 1))  # (3, 2, B): ω and α in the platform frame
+    body = _matvec_t(geo.R, motion)  # (3, 2, B): ω and α in the platform frame
     i_body = _matvec(inertia, body)
-    n_body = i_body[:, 1:] + 0.0 + _cross(body[:, :1], i_body[:, :1])
-    moment = _matvec(geo.R, n_body) + 0.0 + _cross(r, force)
+    gyro_lever = _cross(torch.cat((body[:, :1], r), 1), torch.cat((i_body[:, :1], force), 1))
+    n_body = i_body[:, 1:] + 0.0 + gyro_lever[:, :1]
+    moment = _matvec(geo.R, n_body) + 0.0 + gyro_lever[:, 1:]
 
     # Legs: platform-joint motion, the leg's angular motion, then both parts' COM accelerations.
     s, inv_l, rb = geo.s, geo.inv_length, geo.rb
     v_joint = v + 0.0 + omega_x_points[:, :6]
     a_joint = a_points[:, :6]
     rate = _dot(s, v_joint)
-    w_leg = _cross(s, v_joint) * inv_l
-    alpha_leg = (_cross(s, a_joint) - 2.0 * rate * w_leg) * inv_l
+    s_x_v, s_x_a = _cross(s[:, None], torch.stack((v_joint, a_joint), 1)).unbind(1)
+    w_leg = s_x_v * inv_l
+    alpha_leg = (s_x_a - 2.0 * rate * w_leg) * inv_l
     w2 = _dot(w_leg, w_leg)
-    tangential = _cross(alpha_leg, s) - w2 * s  # accel. at unit distance
+    # The leg's moment is I_t α_leg: α_leg and ω_leg are perpendicular to the leg, so the axial
+    # inertia and ω × Iω drop out.
+    a_x_s, spin = _cross(torch.stack((alpha_leg, alpha_leg * (pt.it * inv_l)), 1), s[:, None]).unbind(1)
+    tangential = a_x_s - w2 * s  # accel. at unit distance
     f1 = pt.m1 * (pt.e1 * tangential - g)
     f2 = pt.m2 * (a_joint - pt.e2 * tangential - g)
-    # Map both parts' loads onto the joint velocity v_B (virtual work). The leg's moment is I_t α_leg:
-    # α_leg and ω_leg are perpendicular to the leg, so the axial inertia and ω × Iω drop out.
+    # Map both parts' loads onto the joint velocity v_B (virtual work).
     k1, k2 = pt.e1 * inv_l, pt.e2 * inv_l
     radial = k1 * f1 - k2 * f2
     along = _dot(s, radial)
-    spin = _cross(alpha_leg * (pt.it * inv_l), s)
     f_joint = f2 + radial - along * s + spin  # (3, 6, B)
     legs = torch.cat((f_joint, _cross(rb, f_joint))).sum(1, keepdim=True)  # (6, 1, B)
     return (torch.cat((force, moment)) + legs)[:, 0]
