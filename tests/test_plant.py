@@ -356,3 +356,22 @@ def test_contract_rounds_as_the_batched_matmul(batch):
     am, bm = a.permute(2, 0, 1), b.permute(2, 0, 1)  # (B, 6, 6) [i, k] and [k, j]
     assert same(_contract(a[:, :, None], b[None], 1).permute(2, 0, 1), am @ bm)
     assert same(_contract(a, x[None], 1).T, (am @ x.T[..., None])[..., 0])
+
+
+@pytest.mark.parametrize("batch", [1, 7, 43, 256])
+def test_stacked_euler_maps_equal_the_per_pose_formulas_to_the_bit(plant, batch):
+    """The batch-last ``ω``, ``α`` and ``η̈`` maps, which reuse the geometry's cosines and ``R``,
+    round as :func:`angular_motion` and :func:`euler_accel_from_angular` do."""
+    from hcdrnn.plant.kinematics import (_angular_rows, _euler_accel_rows, _geometry, _rows, angular_motion,
+                                         euler_accel_from_angular)
+
+    g = torch.Generator().manual_seed(batch)
+    q = torch.tensor(HOME_POSE, dtype=DT) + 0.3 * torch.randn(batch, 6, generator=g, dtype=DT)
+    qd, qdd, r = (torch.randn(batch, 6, generator=g, dtype=DT) for _ in range(3))
+    same = lambda a, b: torch.equal(a.contiguous().view(torch.int64), b.contiguous().view(torch.int64))  # noqa: E731
+    geo = _geometry(_rows(q), plant.tensors())
+    for acc in (None, qdd):
+        omega, alpha = _angular_rows(geo, _rows(qd), None if acc is None else _rows(acc))
+        omega_ref, alpha_ref = angular_motion(q[:, 3:], qd[:, 3:], None if acc is None else acc[:, 3:])
+        assert same(omega.T, omega_ref) and same(alpha.T, alpha_ref)
+    assert same(_euler_accel_rows(geo, _rows(r)[3:]).T, euler_accel_from_angular(q[:, 3:], r[:, 3:]))

@@ -26,22 +26,21 @@ import torch
 from hcdrnn.errors import ConfigError
 from hcdrnn.shapes import broadcast_shapes
 from hcdrnn.plant.kinematics import (
+    _angular_rows,
     _cross,
     _dot,
+    _euler_accel_rows,
     _Geometry,
     _geometry,
     _matvec,
     _matvec_t,
     _rotation,
     _rows,
-    _sum3,
     _twist_jacobian,
     _unrows,
-    angular_motion,
     check_conditioning,
     check_finite,
     check_legs,
-    euler_accel_from_angular,
     euler_rate_matrix,
 )
 from hcdrnn.plant.params import PlantBatch, PlantTensors, StewartParams
@@ -99,15 +98,15 @@ def _wrench(geo: _Geometry, pt: PlantTensors, v, omega, acc, alpha) -> torch.Ten
     return (torch.cat((force, moment)) + legs)[:, 0]
 
 
-def _platform_motion(q, qd, qdd=None):
+def _platform_motion(geo: _Geometry, qd, qdd=None):
     """Velocity, angular velocity, acceleration and angular acceleration (each (3, 1, B)).
 
-    ``q``, ``qd``, ``qdd`` are batch-last (6, B). Without ``qdd`` the accelerations returned are
-    the velocity-product part: zero linear acceleration and ``α = Ė η̇``.
+    ``qd``, ``qdd`` are batch-last (6, B). Without ``qdd`` the accelerations returned are the
+    velocity-product part: zero linear acceleration and ``α = Ė η̇``.
     """
-    omega, alpha = angular_motion(q[3:].T, qd[3:].T, None if qdd is None else qdd[3:].T)
-    acc = torch.zeros_like(q[:3, None]) if qdd is None else qdd[:3, None]
-    return qd[:3, None], omega.T[:, None], acc, alpha.T[:, None]
+    omega, alpha = _angular_rows(geo, qd, qdd)
+    acc = torch.zeros_like(qd[:3, None]) if qdd is None else qdd[:3, None]
+    return qd[:3, None], omega[:, None], acc, alpha[:, None]
 
 
 def inverse_dynamics(
@@ -138,7 +137,7 @@ def inverse_dynamics(
             check_finite(_unrows(x, shape), name)
         check_legs(_unrows(geo.length, shape), params)
         check_conditioning(jx.reshape(*shape, 6, 6))
-    w = _wrench(geo, pt, *_platform_motion(q, qd, qdd))
+    w = _wrench(geo, pt, *_platform_motion(geo, qd, qdd))
     forces = torch.linalg.solve(jx.transpose(-1, -2), w.T)  # J_xᵀ F = W
     return forces.reshape(*shape, 6)
 
@@ -215,17 +214,16 @@ def forward_dynamics(
     """
     total = forces if disturbance is None else forces + disturbance
     shape = broadcast_shapes(q.shape, qd.shape, total.shape)[:-1]
-    q_flat = q.expand(*shape, 6).reshape(-1, 6)
-    qr, qdr = _rows(q_flat), _rows(qd.expand(*shape, 6))
+    qr, qdr = _rows(q.expand(*shape, 6)), _rows(qd.expand(*shape, 6))
     pt = params.tensors(q.dtype, q.device)
     _check_rows(pt, qr.shape[1])
     geo = _geometry(qr, pt)
     jcols = _jacobian_cols(geo)
     # With p̈ = 0 and η̈ = 0 (so α = Ė η̇): M_x [p̈; α − Ė η̇] = J_xᵀ (F + d) − w0.
-    w0 = _wrench(geo, pt, *_platform_motion(qr, qdr))  # (6, B)
+    w0 = _wrench(geo, pt, *_platform_motion(geo, qdr))  # (6, B)
     rhs = _contract(jcols, _rows(total.expand(*shape, 6))[None], 1) - w0
     acc = torch.linalg.solve(_task_mass_matrix(geo, pt, jcols), rhs.T)
-    out = torch.cat((acc[:, :3], euler_accel_from_angular(q_flat[:, 3:], acc[:, 3:])), dim=-1)
+    out = torch.cat((acc[:, :3], _euler_accel_rows(geo, acc[:, 3:].T).T), dim=-1)
     return out.reshape(*shape, 6)
 
 
@@ -244,7 +242,7 @@ def energy(q: torch.Tensor, qd: torch.Tensor, params: StewartParams | PlantBatch
     pt = params.tensors(q.dtype, q.device)
     _check_rows(pt, q.shape[1])
     geo = _geometry(q, pt)
-    v, omega, _, _ = _platform_motion(q, qd)
+    v, omega, _, _ = _platform_motion(geo, qd)
     g, r = pt.g_col, geo.r
     v_com = v + 0.0 + _cross(omega, r)
     w_body = _matvec_t(geo.R, omega)

@@ -139,6 +139,8 @@ class _Geometry(NamedTuple):
     s: torch.Tensor  # (3, 6, B) unit leg vectors
     length: torch.Tensor  # (6, B)
     inv_length: torch.Tensor  # (6, B)
+    cos: torch.Tensor  # (3, B) cosines of roll, pitch, yaw
+    sin: torch.Tensor  # (3, B) sines of roll, pitch, yaw
 
     @property
     def rb(self) -> torch.Tensor:
@@ -151,12 +153,13 @@ class _Geometry(NamedTuple):
         return self.points[:, 6:]
 
 
-def _rotation_entries(q: torch.Tensor) -> torch.Tensor:
-    """``R`` (3, 3, 1, B) of poses ``q`` given batch-last (6, B)."""
-    (cr, cp, cy), (sr, sp, sy) = torch.cos(q[3:6]).unbind(0), torch.sin(q[3:6]).unbind(0)
+def _rotation_entries(cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """``R`` (3, 3, 1, B) from the cosines and sines (3, B) of roll, pitch and yaw."""
+    (cr, cp, cy), (sr, sp, sy) = cos.unbind(0), sin.unbind(0)
+    cy_sp, sy_sp = cy * sp, sy * sp
     rows = (
-        (cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
-        (sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
+        (cy * cp, cy_sp * sr - sy * cr, cy_sp * cr + sy * sr),
+        (sy * cp, sy_sp * sr + cy * cr, sy_sp * cr - cy * sr),
         (-sp, cp * sr, cp * cr),
     )
     return torch.stack([e for row in rows for e in row]).reshape(3, 3, 1, -1)
@@ -164,12 +167,48 @@ def _rotation_entries(q: torch.Tensor) -> torch.Tensor:
 
 def _geometry(q: torch.Tensor, pt: PlantTensors) -> _Geometry:
     """Leg geometry of poses ``q`` given batch-last, (6, B)."""
-    R = _rotation_entries(q)
+    cos, sin = torch.cos(q[3:6]), torch.sin(q[3:6])
+    R = _rotation_entries(cos, sin)
     points = _matvec(R, pt.joints)  # (3, 7, B)
     leg = q[0:3, None] + points[:, :6] - pt.a_cols
     length = torch.sqrt(_dot(leg, leg))
     inv = 1.0 / length
-    return _Geometry(R, points, leg * inv, length, inv)
+    return _Geometry(R, points, leg * inv, length, inv, cos, sin)
+
+
+def _euler_map(geo: _Geometry, rates: torch.Tensor, yaw_pair: tuple) -> torch.Tensor:
+    """``E(η) η̇`` (3, B) for Euler rates (3, B); ``yaw_pair`` from :func:`_yaw_pair`.
+
+    ``E``'s first column (cos y cos p, sin y cos p, −sin p) is ``R``'s, shared with the geometry.
+    """
+    (w, u), d = yaw_pair, rates
+    first = geo.R[:, 0, 0]
+    return torch.cat((first[:2] * d[0] + u * d[1], first[2:] * d[0] + d[2:]))
+
+
+def _yaw_pair(geo: _Geometry) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(cos y, sin y)`` and ``(−sin y, cos y)``, each (2, B): rows of ``E`` and ``Ė``, stacked."""
+    cy, sy = geo.cos[2], geo.sin[2]
+    return torch.stack((cy, sy)), torch.stack((-sy, cy))
+
+
+def _angular_rows(geo: _Geometry, qd: torch.Tensor, qdd: torch.Tensor | None = None):
+    """:func:`angular_motion` on batch-last poses (6, B): ``(ω, α)`` (3, B) each, ``α = Ė η̇`` without ``qdd``."""
+    yaw_pair = _yaw_pair(geo)
+    (w, u), cp, sp = yaw_pair, geo.cos[1], geo.sin[1]
+    dr, dp, dy = qd[3:4], qd[4:5], qd[5:6]
+    omega = _euler_map(geo, qd[3:], yaw_pair)
+    edot = torch.cat(((u * dy * cp - w * sp * dp) * dr - w * dy * dp, -cp * dp * dr))
+    return omega, edot if qdd is None else _euler_map(geo, qdd[3:], yaw_pair) + edot
+
+
+def _euler_accel_rows(geo: _Geometry, r: torch.Tensor) -> torch.Tensor:
+    """:func:`euler_accel_from_angular` on batch-last rows: ``η̈`` (3, B) from ``r = α − Ė η̇`` (3, B)."""
+    w, u = _yaw_pair(geo)
+    both = torch.stack((w, u)) * r[None, :2]  # (2, 2, B)
+    roll_pitch = both[:, 0] + both[:, 1]
+    roll = roll_pitch[:1] / geo.cos[1]
+    return torch.cat((roll, roll_pitch[1:], r[2:] + geo.sin[1] * roll))
 
 
 def _twist_jacobian(geo: _Geometry) -> torch.Tensor:
