@@ -323,7 +323,7 @@ def test_broadcast_shapes_rejects_what_torch_rejects():
         broadcast_shapes((2, 6), (3, 6))
 
 
-@pytest.mark.parametrize("batch", [1, 7, 43, 256])
+@pytest.mark.parametrize("batch", [1, 7, 43, 256, 1024])  # 1024: _cross per component, not rolled
 def test_stacked_helpers_equal_the_component_formulas_to_the_bit(batch):
     """The dynamics' (3, N, B) helpers round as the formulas on separate (N, B) components do: the
     cross and dot products, the 3×3 products, and a leg sum ``sum(1)`` as ``sum(0)`` of each component."""

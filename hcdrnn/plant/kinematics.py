@@ -93,8 +93,16 @@ def euler_accel_from_angular(euler: torch.Tensor, alpha_minus_edot: torch.Tensor
 # which adds in the order of ``sum(0)`` of each (6, B) component.
 
 
+# Up to this batch, ``_cross`` rolls whole operands (7 torch calls, for dispatch-bound batches); above
+# it, it works per component (12 calls, but fewer passes over memory).
+_ROLLED_CROSS_MAX_BATCH = 512
+
+
 def _cross(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``u × v`` of (3, ...) vector fields (broadcasting)."""
+    if max(u.shape[-1], v.shape[-1]) <= _ROLLED_CROSS_MAX_BATCH:
+        # Component i is u_{i+1} v_{i+2} − u_{i+2} v_{i+1} (indices mod 3): the formula, rolled.
+        return u.roll(-1, 0) * v.roll(1, 0) - u.roll(1, 0) * v.roll(-1, 0)
     u0, u1, u2 = u.unbind(0)
     v0, v1, v2 = v.unbind(0)
     return torch.stack((u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0))
