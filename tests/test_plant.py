@@ -321,3 +321,57 @@ def test_broadcast_shapes_rejects_what_torch_rejects():
         torch.broadcast_shapes((2, 6), (3, 6))
     with pytest.raises(RuntimeError, match="cannot be broadcast"):
         broadcast_shapes((2, 6), (3, 6))
+
+
+@pytest.mark.parametrize("batch", [1, 7, 43, 256, 1024])  # 1024: _cross per component, not rolled
+def test_stacked_helpers_equal_the_component_formulas_to_the_bit(batch):
+    """The dynamics' (3, N, B) helpers round as the formulas on separate (N, B) components do: the
+    cross and dot products, the 3×3 products, and a leg sum ``sum(1)`` as ``sum(0)`` of each component."""
+    from hcdrnn.plant.kinematics import _cross, _dot, _matvec, _matvec_t
+
+    g = torch.Generator().manual_seed(batch)
+    u, v = (torch.randn(3, 6, batch, generator=g, dtype=DT) * 10 ** torch.randn(3, 6, batch, generator=g, dtype=DT)
+            for _ in range(2))
+    m = torch.randn(3, 3, 1, batch, generator=g, dtype=DT)
+    (u0, u1, u2), (v0, v1, v2) = u.unbind(0), v.unbind(0)
+    same = lambda a, b: torch.equal(a.view(torch.int64), b.view(torch.int64))  # noqa: E731
+    assert same(_cross(u, v), torch.stack((u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0)))
+    assert same(_dot(u, v), u0 * v0 + u1 * v1 + u2 * v2)
+    assert same(_matvec(m, u), torch.stack([m[i, 0] * u0 + m[i, 1] * u1 + m[i, 2] * u2 for i in range(3)]))
+    assert same(_matvec_t(m, u), torch.stack([m[0, i] * u0 + m[1, i] * u1 + m[2, i] * u2 for i in range(3)]))
+    assert same(u.sum(1, keepdim=True), torch.stack([c.contiguous().sum(0, keepdim=True) for c in u.unbind(0)]))
+    assert torch.allclose(_cross(u, v), torch.linalg.cross(u, v, dim=0))
+
+
+@pytest.mark.parametrize("batch", [1, 7, 43, 256])
+def test_contract_rounds_as_the_batched_matmul(batch):
+    """``_contract`` of stacked (n, n, B) factors equals ``@`` on the (B, n, n) form to the bit."""
+    from hcdrnn.plant.dynamics import _contract
+
+    g = torch.Generator().manual_seed(batch)
+    a, b = (torch.randn(6, 6, batch, generator=g, dtype=DT) * 10 ** torch.randn(6, 6, batch, generator=g, dtype=DT)
+            for _ in range(2))
+    x = torch.randn(6, batch, generator=g, dtype=DT)
+    same = lambda u, v: torch.equal(u.contiguous().view(torch.int64), v.contiguous().view(torch.int64))  # noqa: E731
+    am, bm = a.permute(2, 0, 1), b.permute(2, 0, 1)  # (B, 6, 6) [i, k] and [k, j]
+    assert same(_contract(a[:, :, None], b[None], 1).permute(2, 0, 1), am @ bm)
+    assert same(_contract(a, x[None], 1).T, (am @ x.T[..., None])[..., 0])
+
+
+@pytest.mark.parametrize("batch", [1, 7, 43, 256])
+def test_stacked_euler_maps_equal_the_per_pose_formulas_to_the_bit(plant, batch):
+    """The batch-last ``ω``, ``α`` and ``η̈`` maps, which reuse the geometry's cosines and ``R``,
+    round as :func:`angular_motion` and :func:`euler_accel_from_angular` do."""
+    from hcdrnn.plant.kinematics import (_angular_rows, _euler_accel_rows, _geometry, _rows, angular_motion,
+                                         euler_accel_from_angular)
+
+    g = torch.Generator().manual_seed(batch)
+    q = torch.tensor(HOME_POSE, dtype=DT) + 0.3 * torch.randn(batch, 6, generator=g, dtype=DT)
+    qd, qdd, r = (torch.randn(batch, 6, generator=g, dtype=DT) for _ in range(3))
+    same = lambda a, b: torch.equal(a.contiguous().view(torch.int64), b.contiguous().view(torch.int64))  # noqa: E731
+    geo = _geometry(_rows(q), plant.tensors())
+    for acc in (None, qdd):
+        omega, alpha = _angular_rows(geo, _rows(qd), None if acc is None else _rows(acc))
+        omega_ref, alpha_ref = angular_motion(q[:, 3:], qd[:, 3:], None if acc is None else acc[:, 3:])
+        assert same(omega.T, omega_ref) and same(alpha.T, alpha_ref)
+    assert same(_euler_accel_rows(geo, _rows(r)[3:]).T, euler_accel_from_angular(q[:, 3:], r[:, 3:]))

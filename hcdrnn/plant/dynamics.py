@@ -12,10 +12,11 @@ twist Jacobian of the legs, ``F`` the actuator forces and ``d`` external forces 
 Inverse dynamics solves it for ``F``; forward dynamics for ``[p̈; α]``, then ``η̈`` from
 ``α = E η̈ + Ė η̇``. ``docs/plant.md`` has the derivation.
 
-Implementation note: the hot path works batch-last on vector *components* (tuples of three
-tensors of shape (1, B) for the platform and (6, B) for the legs) rather than on (..., 6, 3)
-tensors: PyTorch on the CPU is slow at reductions over a trailing dimension of size 3 and at
-broadcasting along the innermost dimension (``bench/bench_plant.py`` measures the result).
+Implementation note: the hot path works batch-last on vector fields stacked component first,
+(3, 1, B) for the platform and (3, 6, B) for the legs, rather than on (..., 6, 3) tensors: PyTorch
+on the CPU is slow at reductions over a trailing dimension of size 3 and at broadcasting along the
+innermost dimension (``bench/bench_plant.py`` measures the result). Each stacked expression rounds
+as the same formula on separate components does (``kinematics._cross`` and its neighbours).
 """
 
 from __future__ import annotations
@@ -25,36 +26,24 @@ import torch
 from hcdrnn.errors import ConfigError
 from hcdrnn.shapes import broadcast_shapes
 from hcdrnn.plant.kinematics import (
-    Vec,
-    _add,
+    _angular_rows,
     _cross,
     _dot,
+    _euler_accel_rows,
     _Geometry,
     _geometry,
     _matvec,
+    _matvec_t,
     _rotation,
     _rows,
-    _scale,
-    _split,
-    _transpose,
     _twist_jacobian,
     _unrows,
-    angular_motion,
     check_conditioning,
     check_finite,
     check_legs,
-    euler_accel_from_angular,
     euler_rate_matrix,
 )
 from hcdrnn.plant.params import PlantBatch, PlantTensors, StewartParams
-
-
-def _inertia_entries(pt: PlantTensors):
-    """The platform inertia as a 3×3 nested sequence for :func:`_matvec`: Python floats for one plant,
-    (1, B) tensors for a :class:`PlantBatch` (``inertia`` (B, 3, 3))."""
-    if pt.inertia_float is not None:
-        return pt.inertia_float
-    return pt.inertia.permute(1, 2, 0).unsqueeze(2)  # [i][j] -> (1, B)
 
 
 def _check_rows(pt: PlantTensors, batch: int) -> None:
@@ -64,54 +53,60 @@ def _check_rows(pt: PlantTensors, batch: int) -> None:
                           f"got {batch} rows")
 
 
-def _wrench(geo: _Geometry, pt: PlantTensors, v: Vec, omega: Vec, acc: Vec, alpha: Vec) -> torch.Tensor:
+def _wrench(geo: _Geometry, pt: PlantTensors, v, omega, acc, alpha) -> torch.Tensor:
     """Inertia-and-gravity wrench ``W`` (6, B) of all 13 bodies on the platform twist.
 
     ``v``, ``omega``, ``acc``, ``alpha``: the platform origin's velocity, angular velocity,
-    acceleration and angular acceleration (components of shape (1, B)).
+    acceleration and angular acceleration (3, 1, B).
     """
-    g = pt.g_float
+    g = pt.g_col
+    # Accelerations of the platform joints and the COM (geo.points) from the platform's motion.
+    # Cross products that share a factor are taken together, stacked along dim 1.
+    motion = torch.cat((omega, alpha), 1)  # (3, 2, B)
+    omega_x_points, alpha_x_points = _cross(motion[:, :, None], geo.points[:, None]).unbind(1)
+    a_points = acc + 0.0 + alpha_x_points + _cross(omega, omega_x_points)
     # Platform: force at the COM; moment about the COM from body-frame inertia, moved to the origin.
-    r = _matvec(geo.R, pt.c_float)
-    a_com = _add(acc, _cross(alpha, r), _cross(omega, _cross(omega, r)))
-    force = tuple(pt.m * (a_com[k] - g[k]) for k in range(3))
-    inertia = _inertia_entries(pt)
-    w_body, a_body = _matvec(_transpose(geo.R), omega), _matvec(_transpose(geo.R), alpha)
-    n_body = _add(_matvec(inertia, a_body), _cross(w_body, _matvec(inertia, w_body)))
-    moment = _add(_matvec(geo.R, n_body), _cross(r, force))
+    r, inertia = geo.r, pt.inertia_cols
+    force = pt.m * (a_points[:, 6:] - g)
+    body = _matvec_t(geo.R, motion)  # (3, 2, B): ω and α in the platform frame
+    i_body = _matvec(inertia, body)
+    gyro_lever = _cross(torch.cat((body[:, :1], r), 1), torch.cat((i_body[:, :1], force), 1))
+    n_body = i_body[:, 1:] + 0.0 + gyro_lever[:, :1]
+    moment = _matvec(geo.R, n_body) + 0.0 + gyro_lever[:, 1:]
 
     # Legs: platform-joint motion, the leg's angular motion, then both parts' COM accelerations.
-    s, inv_l = geo.s, geo.inv_length
-    v_joint = _add(v, _cross(omega, geo.rb))
+    s, inv_l, rb = geo.s, geo.inv_length, geo.rb
+    v_joint = v + 0.0 + omega_x_points[:, :6]
+    a_joint = a_points[:, :6]
     rate = _dot(s, v_joint)
-    w_leg = _scale(_cross(s, v_joint), inv_l)
-    a_joint = _add(acc, _cross(alpha, geo.rb), _cross(omega, _cross(omega, geo.rb)))
-    alpha_leg = tuple((c - 2.0 * rate * w) * inv_l for c, w in zip(_cross(s, a_joint), w_leg))
+    s_x_v, s_x_a = _cross(s[:, None], torch.stack((v_joint, a_joint), 1)).unbind(1)
+    w_leg = s_x_v * inv_l
+    alpha_leg = (s_x_a - 2.0 * rate * w_leg) * inv_l
     w2 = _dot(w_leg, w_leg)
-    tangential = tuple(t - w2 * sk for t, sk in zip(_cross(alpha_leg, s), s))  # accel. at unit distance
-    f1 = tuple(pt.m1 * (pt.e1 * t - gk) for t, gk in zip(tangential, g))
-    f2 = tuple(pt.m2 * (aj - pt.e2 * t - gk) for aj, t, gk in zip(a_joint, tangential, g))
-    # Map both parts' loads onto the joint velocity v_B (virtual work). The leg's moment is I_t α_leg:
-    # α_leg and ω_leg are perpendicular to the leg, so the axial inertia and ω × Iω drop out.
+    # The leg's moment is I_t α_leg: α_leg and ω_leg are perpendicular to the leg, so the axial
+    # inertia and ω × Iω drop out.
+    a_x_s, spin = _cross(torch.stack((alpha_leg, alpha_leg * (pt.it * inv_l)), 1), s[:, None]).unbind(1)
+    tangential = a_x_s - w2 * s  # accel. at unit distance
+    f1 = pt.m1 * (pt.e1 * tangential - g)
+    f2 = pt.m2 * (a_joint - pt.e2 * tangential - g)
+    # Map both parts' loads onto the joint velocity v_B (virtual work).
     k1, k2 = pt.e1 * inv_l, pt.e2 * inv_l
-    radial = tuple(k1 * a - k2 * b for a, b in zip(f1, f2))
+    radial = k1 * f1 - k2 * f2
     along = _dot(s, radial)
-    spin = _cross(_scale(alpha_leg, pt.it * inv_l), s)
-    f_joint = tuple(f2[k] + radial[k] - along * s[k] + spin[k] for k in range(3))  # (6, B) each
-    force = tuple(force[k] + f_joint[k].sum(0, keepdim=True) for k in range(3))
-    moment = tuple(moment[k] + m.sum(0, keepdim=True) for k, m in enumerate(_cross(geo.rb, f_joint)))
-    return torch.cat((*force, *moment), dim=0)
+    f_joint = f2 + radial - along * s + spin  # (3, 6, B)
+    legs = torch.cat((f_joint, _cross(rb, f_joint))).sum(1, keepdim=True)  # (6, 1, B)
+    return (torch.cat((force, moment)) + legs)[:, 0]
 
 
-def _platform_motion(q, qd, qdd=None):
-    """Components (1, B) of velocity, angular velocity, acceleration and angular acceleration.
+def _platform_motion(geo: _Geometry, qd, qdd=None):
+    """Velocity, angular velocity, acceleration and angular acceleration (each (3, 1, B)).
 
-    ``q``, ``qd``, ``qdd`` are batch-last (6, B). Without ``qdd`` the accelerations returned are
-    the velocity-product part: zero linear acceleration and ``α = Ė η̇``.
+    ``qd``, ``qdd`` are batch-last (6, B). Without ``qdd`` the accelerations returned are the
+    velocity-product part: zero linear acceleration and ``α = Ė η̇``.
     """
-    omega, alpha = angular_motion(q[3:].T, qd[3:].T, None if qdd is None else qdd[3:].T)
-    acc = (torch.zeros_like(q[:1]),) * 3 if qdd is None else _split(qdd, 0)
-    return _split(qd, 0), _split(omega.T, 0), acc, _split(alpha.T, 0)
+    omega, alpha = _angular_rows(geo, qd, qdd)
+    acc = torch.zeros_like(qd[:3, None]) if qdd is None else qdd[:3, None]
+    return qd[:3, None], omega[:, None], acc, alpha[:, None]
 
 
 def inverse_dynamics(
@@ -142,51 +137,68 @@ def inverse_dynamics(
             check_finite(_unrows(x, shape), name)
         check_legs(_unrows(geo.length, shape), params)
         check_conditioning(jx.reshape(*shape, 6, 6))
-    w = _wrench(geo, pt, *_platform_motion(q, qd, qdd))
+    w = _wrench(geo, pt, *_platform_motion(geo, qd, qdd))
     forces = torch.linalg.solve(jx.transpose(-1, -2), w.T)  # J_xᵀ F = W
     return forces.reshape(*shape, 6)
 
 
-def _skew(v: Vec) -> list[list]:
-    """``[v]×`` as a nested list of (1, B) entries."""
-    z = torch.zeros_like(v[0])
-    return [[z, -v[2], v[1]], [v[2], z, -v[0]], [-v[1], v[0], z]]
+def _contract(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
+    """``Σ_k a_k b_k`` over ``dim`` (broadcasting), added in order from 0 as a batched matmul does.
+
+    ``torch.sum`` over a dimension may add in another order when the batch is small, so the terms
+    are added one at a time: the same bits as ``@`` on the (B, n, n) form.
+    """
+    terms = (a * b).unbind(dim)
+    acc = terms[0] + 0.0
+    for t in terms[1:]:
+        acc = acc + t
+    return acc
 
 
-def _task_mass_matrix(geo: _Geometry, pt: PlantTensors, jx: torch.Tensor) -> torch.Tensor:
+def _jacobian_cols(geo: _Geometry) -> torch.Tensor:
+    """``J_x`` stacked (6, 6, B), indexed [component, leg]: the transpose of :func:`_twist_jacobian`'s rows."""
+    return torch.cat((geo.s, _cross(geo.rb, geo.s)))
+
+
+# Entries of [v]× in row-major order, as rows of (0, v_0, v_1, v_2, −v_0, −v_1, −v_2).
+_SKEW_ROWS = (0, 6, 2, 3, 0, 4, 5, 1, 0)
+
+
+def _task_mass_matrix(geo: _Geometry, pt: PlantTensors, jcols: torch.Tensor) -> torch.Tensor:
     """``M_x`` (B, 6, 6): the inertia of all 13 bodies seen from the platform twist ``[ṗ; ω]``.
 
     Leg i seen from its joint velocity ``v_B = G x`` (``G = [I, −[R b]×]``) has inertia
-    ``α_i I − β_i s sᵀ``, so ``Gᵀ M_B G = α_i GᵀG − β_i j_i j_iᵀ`` with ``j_i`` the row of ``J_x``.
-    The platform's spatial inertia has the same ``GᵀG`` form with mass ``m`` at ``r = R c``, plus
-    its rotational inertia ``R I Rᵀ``.
+    ``α_i I − β_i s sᵀ``, so ``Gᵀ M_B G = α_i GᵀG − β_i j_i j_iᵀ`` with ``j_i`` the row of ``J_x``
+    (``jcols``, from :func:`_jacobian_cols`). The platform's spatial inertia has the same ``GᵀG``
+    form with mass ``m`` at ``r = R c``, plus its rotational inertia ``R I Rᵀ``.
     """
     inv_l = geo.inv_length
     k1, k2 = pt.e1 * inv_l, pt.e2 * inv_l
     beta = pt.m1 * k1**2 + pt.m2 * (k2**2 - 2.0 * k2) + pt.it * inv_l**2  # (6, B)
     alpha = pt.m2 + beta
-    r = _matvec(geo.R, pt.c_float)
+    rb, r = geo.rb, geo.r
     # Σ weight · GᵀG over the legs (weight α_i at R b_i) and the platform (weight m at r).
     s0 = alpha.sum(0, keepdim=True) + pt.m  # (1, B)
-    s1 = [(alpha * geo.rb[k]).sum(0, keepdim=True) + pt.m * r[k] for k in range(3)]
-    rr = [[(alpha * geo.rb[i] * geo.rb[j]).sum(0, keepdim=True) + pt.m * r[i] * r[j] for j in range(3)]
-          for i in range(3)]
-    trace = rr[0][0] + rr[1][1] + rr[2][2]
-    zero = torch.zeros_like(s0)
-    top = [[s0 if i == j else zero for j in range(3)] + [-e for e in row] for i, row in enumerate(_skew(s1))]
-    bottom = [row + [(trace if i == j else zero) - rr[i][j] for j in range(3)] for i, row in enumerate(_skew(s1))]
-    entries = [e for row in top + bottom for e in row]
+    arb = alpha * rb  # (3, 6, B)
+    s1 = (arb.sum(1, keepdim=True) + pt.m * r)[:, 0]  # (3, B)
+    rr = (arb[:, None] * rb[None]).sum(2) + pt.m * r[:, None, 0] * r[None, :, 0]  # (3, 3, B)
+    trace = rr[0, 0] + rr[1, 1] + rr[2, 2]
+    eye = torch.eye(3, dtype=torch.bool, device=s0.device)[:, :, None]
+    signed = torch.cat((torch.zeros_like(s0), s1, -s1))
+    skew = torch.cat([signed[k : k + 1] for k in _SKEW_ROWS]).reshape(3, 3, -1)  # [s1]×, +0.0 diagonal
     rot = _rotation(geo)
-    mx = torch.cat(entries, 0).T.reshape(-1, 6, 6)
-    mx[:, 3:, 3:] += rot @ pt.inertia @ rot.transpose(-1, -2)
-    return mx - (jx * beta.T[..., None]).transpose(-1, -2) @ jx
+    r_i = (rot @ pt.inertia).permute(1, 2, 0)  # (3, 3, B) [i, k]
+    rir = _contract(r_i[:, None], geo.R[None, :, :, 0], 2)  # R I Rᵀ
+    br = torch.where(eye, trace, 0.0) - rr + rir
+    mx = torch.cat((torch.cat((torch.where(eye, s0, 0.0), -skew), 1), torch.cat((skew, br), 1)))
+    return (mx - _contract((jcols * beta)[:, None], jcols[None], 2)).permute(2, 0, 1)
 
 
 def task_mass_matrix(q: torch.Tensor, params: StewartParams) -> torch.Tensor:
     """``M_x(q)`` (..., 6, 6), the mass matrix in platform-twist coordinates ``[ṗ; ω]``."""
     pt = params.tensors(q.dtype, q.device)
     geo = _geometry(_rows(q), pt)
-    return _task_mass_matrix(geo, pt, _twist_jacobian(geo)).reshape(*q.shape[:-1], 6, 6)
+    return _task_mass_matrix(geo, pt, _jacobian_cols(geo)).reshape(*q.shape[:-1], 6, 6)
 
 
 def forward_dynamics(
@@ -202,17 +214,16 @@ def forward_dynamics(
     """
     total = forces if disturbance is None else forces + disturbance
     shape = broadcast_shapes(q.shape, qd.shape, total.shape)[:-1]
-    q_flat = q.expand(*shape, 6).reshape(-1, 6)
-    qr, qdr = _rows(q_flat), _rows(qd.expand(*shape, 6))
+    qr, qdr = _rows(q.expand(*shape, 6)), _rows(qd.expand(*shape, 6))
     pt = params.tensors(q.dtype, q.device)
     _check_rows(pt, qr.shape[1])
     geo = _geometry(qr, pt)
-    jx = _twist_jacobian(geo)
+    jcols = _jacobian_cols(geo)
     # With p̈ = 0 and η̈ = 0 (so α = Ė η̇): M_x [p̈; α − Ė η̇] = J_xᵀ (F + d) − w0.
-    w0 = _wrench(geo, pt, *_platform_motion(qr, qdr)).T  # (B, 6)
-    rhs = (jx.transpose(-1, -2) @ total.expand(*shape, 6).reshape(-1, 6, 1))[..., 0] - w0
-    acc = torch.linalg.solve(_task_mass_matrix(geo, pt, jx), rhs)
-    out = torch.cat((acc[:, :3], euler_accel_from_angular(q_flat[:, 3:], acc[:, 3:])), dim=-1)
+    w0 = _wrench(geo, pt, *_platform_motion(geo, qdr))  # (6, B)
+    rhs = _contract(jcols, _rows(total.expand(*shape, 6))[None], 1) - w0
+    acc = torch.linalg.solve(_task_mass_matrix(geo, pt, jcols), rhs.T)
+    out = torch.cat((acc[:, :3], _euler_accel_rows(geo, acc[:, 3:].T).T), dim=-1)
     return out.reshape(*shape, 6)
 
 
@@ -231,23 +242,22 @@ def energy(q: torch.Tensor, qd: torch.Tensor, params: StewartParams | PlantBatch
     pt = params.tensors(q.dtype, q.device)
     _check_rows(pt, q.shape[1])
     geo = _geometry(q, pt)
-    v, omega, _, _ = _platform_motion(q, qd)
-    g = pt.g_float
-    r = _matvec(geo.R, pt.c_float)
-    v_com = _add(v, _cross(omega, r))
-    w_body = _matvec(_transpose(geo.R), omega)
-    kinetic = 0.5 * pt.m * _dot(v_com, v_com) + 0.5 * _dot(w_body, _matvec(_inertia_entries(pt), w_body))
-    potential = -pt.m * _dot(g, _add(_split(q, 0), r))
+    v, omega, _, _ = _platform_motion(geo, qd)
+    g, r = pt.g_col, geo.r
+    v_com = v + 0.0 + _cross(omega, r)
+    w_body = _matvec_t(geo.R, omega)
+    kinetic = 0.5 * pt.m * _dot(v_com, v_com) + 0.5 * _dot(w_body, _matvec(pt.inertia_cols, w_body))
+    potential = -pt.m * _dot(g, q[:3, None] + 0.0 + r)
     # Legs: ṡ = ω_leg × s, cylinder COM at a + e1 s, piston COM at B − e2 s.
     s = geo.s
-    v_joint = _add(v, _cross(omega, geo.rb))
-    w_leg = _scale(_cross(s, v_joint), geo.inv_length)
+    v_joint = v + 0.0 + _cross(omega, geo.rb)
+    w_leg = _cross(s, v_joint) * geo.inv_length
     s_dot = _cross(w_leg, s)
-    v1, v2 = _scale(s_dot, pt.e1), tuple(vj - pt.e2 * sd for vj, sd in zip(v_joint, s_dot))
+    v1, v2 = s_dot * pt.e1, v_joint - pt.e2 * s_dot
     legs = 0.5 * (pt.m1 * _dot(v1, v1) + pt.m2 * _dot(v2, v2) + pt.it * _dot(w_leg, w_leg))
-    joint = _add(_split(q, 0), geo.rb)
-    pos1 = tuple(pt.a[:, k : k + 1] + pt.e1 * s[k] for k in range(3))
-    pos2 = tuple(joint[k] - pt.e2 * s[k] for k in range(3))
+    joint = q[:3, None] + 0.0 + geo.rb
+    pos1 = pt.a_cols + pt.e1 * s
+    pos2 = joint - pt.e2 * s
     legs_pe = -(pt.m1 * _dot(g, pos1) + pt.m2 * _dot(g, pos2))
     kinetic = kinetic + legs.sum(0, keepdim=True)
     potential = potential + legs_pe.sum(0, keepdim=True)

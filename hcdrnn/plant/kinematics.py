@@ -84,36 +84,49 @@ def euler_accel_from_angular(euler: torch.Tensor, alpha_minus_edot: torch.Tensor
     return torch.stack((roll_dd, pitch_dd, yaw_dd), dim=-1)
 
 
-# ---------------------------------------------------------------- component form (the hot path)
+# ---------------------------------------------------------------- stacked form (the hot path)
 # On the CPU, PyTorch is slow at reductions over a trailing dimension of size 3 and at broadcasting
-# along the innermost dimension. The dynamics therefore work "batch-last" on vector components:
-# tuples of three tensors of shape (1, B) for the platform and (6, B) for the legs.
-Vec = tuple  # three tensors: the x, y and z components of a vector field
+# along the innermost dimension. The dynamics therefore work "batch-last" on vector fields stacked
+# component first: tensors (3, N, B) with N = 1 for the platform and N = 6 for the legs. Every
+# helper evaluates the same expression, in the same order, as the formula on separate components,
+# so the results are the same to the bit; a reduction over the legs is ``sum(1)`` of (3, 6, B),
+# which adds in the order of ``sum(0)`` of each (6, B) component.
 
 
-def _cross(u: Vec, v: Vec) -> Vec:
-    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+# Up to this batch, ``_cross`` rolls whole operands (7 torch calls, for dispatch-bound batches); above
+# it, it works per component (12 calls, but fewer passes over memory).
+_ROLLED_CROSS_MAX_BATCH = 512
 
 
-def _dot(u: Vec, v: Vec) -> torch.Tensor:
-    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+def _cross(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``u × v`` of (3, ...) vector fields (broadcasting)."""
+    if max(u.shape[-1], v.shape[-1]) <= _ROLLED_CROSS_MAX_BATCH:
+        # Component i is u_{i+1} v_{i+2} − u_{i+2} v_{i+1} (indices mod 3): the formula, rolled.
+        return u.roll(-1, 0) * v.roll(1, 0) - u.roll(1, 0) * v.roll(-1, 0)
+    u0, u1, u2 = u.unbind(0)
+    v0, v1, v2 = v.unbind(0)
+    return torch.stack((u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0))
 
 
-def _add(*vs: Vec) -> Vec:
-    return tuple(sum(c) for c in zip(*vs))
+def _sum3(p: torch.Tensor, dim: int = 0) -> torch.Tensor:
+    """``(p_0 + p_1) + p_2`` along ``dim`` (size 3), dropping it."""
+    a, b, c = p.unbind(dim)
+    return a + b + c
 
 
-def _scale(u: Vec, k) -> Vec:
-    return (u[0] * k, u[1] * k, u[2] * k)
+def _dot(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``u_0 v_0 + u_1 v_1 + u_2 v_2`` of (3, ...) vector fields; (...)."""
+    return _sum3(u * v)
 
 
-def _matvec(m, v: Vec) -> Vec:
-    """``m @ v`` with ``m`` a 3×3 nested tuple of (broadcastable) entries."""
-    return tuple(m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2] for i in range(3))
+def _matvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``m v`` with ``m`` (3, 3, ...) indexed [i, j] and ``v`` (3, ...); (3, ...)."""
+    return _sum3(m * v[None], 1)
 
 
-def _transpose(m):
-    return tuple(tuple(m[j][i] for j in range(3)) for i in range(3))
+def _matvec_t(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``mᵀ v`` with ``m`` (3, 3, ...) indexed [i, j] and ``v`` (3, ...); (3, ...)."""
+    return _sum3(m * v[:, None])
 
 
 def _rows(x: torch.Tensor) -> torch.Tensor:
@@ -126,46 +139,94 @@ def _unrows(x: torch.Tensor, batch_shape: torch.Size) -> torch.Tensor:
     return x.T.reshape(*batch_shape, x.shape[0])
 
 
-def _split(x: torch.Tensor, start: int) -> Vec:
-    """Rows ``start … start+2`` of ``x`` (d, B) as (1, B) views."""
-    return tuple(x[k : k + 1] for k in range(start, start + 3))
-
-
 class _Geometry(NamedTuple):
-    """Leg geometry as components: the fast internal form of :class:`LegGeometry`."""
+    """Leg geometry as stacked vector fields: the fast internal form of :class:`LegGeometry`."""
 
-    R: tuple  # 3×3 nested tuple of (1, B) entries
-    rb: Vec  # R b_i, components (6, B)
-    s: Vec  # unit leg vectors, components (6, B)
+    R: torch.Tensor  # (3, 3, 1, B) indexed [i, j]
+    points: torch.Tensor  # (3, 7, B): R b_1 … R b_6 and the COM offset R c
+    s: torch.Tensor  # (3, 6, B) unit leg vectors
     length: torch.Tensor  # (6, B)
     inv_length: torch.Tensor  # (6, B)
+    cos: torch.Tensor  # (3, B) cosines of roll, pitch, yaw
+    sin: torch.Tensor  # (3, B) sines of roll, pitch, yaw
+
+    @property
+    def rb(self) -> torch.Tensor:
+        """Platform joints relative to the platform origin, base frame (3, 6, B)."""
+        return self.points[:, :6]
+
+    @property
+    def r(self) -> torch.Tensor:
+        """The platform COM relative to its origin, base frame (3, 1, B)."""
+        return self.points[:, 6:]
+
+
+def _rotation_entries(cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """``R`` (3, 3, 1, B) from the cosines and sines (3, B) of roll, pitch and yaw."""
+    (cr, cp, cy), (sr, sp, sy) = cos.unbind(0), sin.unbind(0)
+    cy_sp, sy_sp = cy * sp, sy * sp
+    rows = (
+        (cy * cp, cy_sp * sr - sy * cr, cy_sp * cr + sy * sr),
+        (sy * cp, sy_sp * sr + cy * cr, sy_sp * cr - cy * sr),
+        (-sp, cp * sr, cp * cr),
+    )
+    return torch.stack([e for row in rows for e in row]).reshape(3, 3, 1, -1)
 
 
 def _geometry(q: torch.Tensor, pt: PlantTensors) -> _Geometry:
     """Leg geometry of poses ``q`` given batch-last, (6, B)."""
-    roll, pitch, yaw = _split(q, 3)
-    cr, sr, cp, sp, cy, sy = (f(a) for a in (roll, pitch, yaw) for f in (torch.cos, torch.sin))
-    R = (
-        (cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
-        (sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
-        (-sp, cp * sr, cp * cr),
-    )
-    rb = _matvec(R, tuple(pt.b[:, j : j + 1] for j in range(3)))  # (6, 1) columns of b
-    p = _split(q, 0)
-    leg = tuple(p[k] + rb[k] - pt.a[:, k : k + 1] for k in range(3))
+    cos, sin = torch.cos(q[3:6]), torch.sin(q[3:6])
+    R = _rotation_entries(cos, sin)
+    points = _matvec(R, pt.joints)  # (3, 7, B)
+    leg = q[0:3, None] + points[:, :6] - pt.a_cols
     length = torch.sqrt(_dot(leg, leg))
     inv = 1.0 / length
-    return _Geometry(R, rb, _scale(leg, inv), length, inv)
+    return _Geometry(R, points, leg * inv, length, inv, cos, sin)
+
+
+def _euler_map(geo: _Geometry, rates: torch.Tensor, yaw_pair: tuple) -> torch.Tensor:
+    """``E(η) η̇`` (3, B) for Euler rates (3, B); ``yaw_pair`` from :func:`_yaw_pair`.
+
+    ``E``'s first column (cos y cos p, sin y cos p, −sin p) is ``R``'s, shared with the geometry.
+    """
+    (w, u), d = yaw_pair, rates
+    first = geo.R[:, 0, 0]
+    return torch.cat((first[:2] * d[0] + u * d[1], first[2:] * d[0] + d[2:]))
+
+
+def _yaw_pair(geo: _Geometry) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(cos y, sin y)`` and ``(−sin y, cos y)``, each (2, B): rows of ``E`` and ``Ė``, stacked."""
+    cy, sy = geo.cos[2], geo.sin[2]
+    return torch.stack((cy, sy)), torch.stack((-sy, cy))
+
+
+def _angular_rows(geo: _Geometry, qd: torch.Tensor, qdd: torch.Tensor | None = None):
+    """:func:`angular_motion` on batch-last poses (6, B): ``(ω, α)`` (3, B) each, ``α = Ė η̇`` without ``qdd``."""
+    yaw_pair = _yaw_pair(geo)
+    (w, u), cp, sp = yaw_pair, geo.cos[1], geo.sin[1]
+    dr, dp, dy = qd[3:4], qd[4:5], qd[5:6]
+    omega = _euler_map(geo, qd[3:], yaw_pair)
+    edot = torch.cat(((u * dy * cp - w * sp * dp) * dr - w * dy * dp, -cp * dp * dr))
+    return omega, edot if qdd is None else _euler_map(geo, qdd[3:], yaw_pair) + edot
+
+
+def _euler_accel_rows(geo: _Geometry, r: torch.Tensor) -> torch.Tensor:
+    """:func:`euler_accel_from_angular` on batch-last rows: ``η̈`` (3, B) from ``r = α − Ė η̇`` (3, B)."""
+    w, u = _yaw_pair(geo)
+    both = torch.stack((w, u)) * r[None, :2]  # (2, 2, B)
+    roll_pitch = both[:, 0] + both[:, 1]
+    roll = roll_pitch[:1] / geo.cos[1]
+    return torch.cat((roll, roll_pitch[1:], r[2:] + geo.sin[1] * roll))
 
 
 def _twist_jacobian(geo: _Geometry) -> torch.Tensor:
     """``J_x`` (B, 6, 6): row i is ``[s_iᵀ, (R b_i × s_i)ᵀ]``."""
-    return torch.stack((*geo.s, *_cross(geo.rb, geo.s)), dim=-1).transpose(0, 1)
+    return torch.cat((geo.s, _cross(geo.rb, geo.s))).permute(2, 1, 0)
 
 
 def _rotation(geo: _Geometry) -> torch.Tensor:
-    """The rotation matrices (B, 3, 3) from the component form."""
-    return torch.cat([e for row in geo.R for e in row], 0).T.reshape(-1, 3, 3)
+    """The rotation matrices (B, 3, 3) from the stacked form."""
+    return geo.R.reshape(9, -1).T.reshape(-1, 3, 3)
 
 
 class LegGeometry(NamedTuple):
@@ -181,7 +242,7 @@ def leg_geometry(q: torch.Tensor, pt: PlantTensors) -> LegGeometry:
     """Inverse kinematics with the intermediate quantities, as (..., 6, 3) tensors."""
     geo = _geometry(_rows(q), pt)
     shape = q.shape[:-1]
-    vec = lambda v: torch.stack([_unrows(c, shape) for c in v], -1)  # noqa: E731
+    vec = lambda v: v.permute(2, 1, 0).reshape(*shape, 6, 3)  # noqa: E731
     return LegGeometry(_rotation(geo).reshape(*shape, 3, 3), vec(geo.rb), _unrows(geo.length, shape), vec(geo.s))
 
 
