@@ -100,6 +100,7 @@ class ArrayLinearisation:
         ts_g = np.tile(_np(ts), cfg.hp)  # σ_r of every group g = 6k + j
         self.w_out = p["w_out"] * ts_g[:, None]  # (G, K'), σ_r folded into the read-out
         self.b_out = None if member.b_out is None else p["b_out"] * ts_g
+        self.w_levels = self.w_out[: 6 * hp].reshape(hp, 6, -1)  # (hp, 6, K'): the read-out of each level
         if self.kind == "mlp":
             self.layers = [(_np(w), None if not member.biases else _np(member.biases[i])) for i, w in
                            enumerate(member.weights)][1:]
@@ -186,14 +187,24 @@ class ArrayLinearisation:
         K6 = 6 * self.K
         base = (ctx["base"] + fut @ self.fut_rows).reshape(*lead, self.hp, K6 + 6)  # R_k Z without predictions
         P = np.empty((*lead, 6 * self.hp), dtype=base.dtype)  # the levels' normalised predictions
-        coefs = None if seed is None else np.empty((*lead, self.hp, 6, self.K), dtype=base.dtype)
+        grad = seed is not None
+        coefs = np.empty((*lead, self.hp, 6, self.K), dtype=base.dtype) if grad else None
         for k in range(self.hp):
             g = slice(6 * k, 6 * k + 6)
             s = base[..., k, :] if k == 0 else base[..., k, :] + P[..., : 6 * k] @ self.pred_rows[k]
-            y, coef = self._head(s[..., :K6].reshape(*lead, 6, self.K), ctx, g, coefs is not None)
+            drive = s[..., :K6].reshape(*lead, 6, self.K)
+            if self.kind == "drnn":  # tanh of the drive (the context term is in it, :meth:`state_terms`)
+                gamma = np.tanh(drive)
+                P[..., g] = s[..., K6:] + (self.w_levels[k] * gamma).sum(-1)
+                if grad:
+                    coefs[..., k, :, :] = gamma  # turned into the drive gradient below, all levels at once
+                continue
+            y, coef = self._head(drive, ctx, g, grad)
             P[..., g] = s[..., K6:] + y
-            if coefs is not None:
+            if grad:
                 coefs[..., k, :, :] = coef
+        if grad and self.kind == "drnn":
+            coefs = self.w_levels * (1.0 - coefs * coefs)
         Y = self.pose_mean + self.pose_scale * P.reshape(*lead, self.hp, 6)
         if coefs is None:
             return Y, None
@@ -227,14 +238,11 @@ class ArrayLinearisation:
 
     def _head(self, drive: np.ndarray, ctx: dict[str, np.ndarray], g: slice,
               grad: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        """The member's output ``σ_r·(net)`` (..., 6) from its drive (..., 6, K), and ``coef`` (..., 6, K),
-        its gradient with respect to the drive (the members of one level are independent)."""
+        """The MLP's or GRU's output ``σ_r·(net)`` (..., 6) from its drive (..., 6, K), and ``coef`` (..., 6, K),
+        its gradient with respect to the drive (the members of one level are independent; the DRNN's
+        head, a tanh, is inline in :meth:`__call__`)."""
         w_out = self.w_out[g]
-        if self.kind == "drnn":
-            gamma = np.tanh(drive)  # the context term is folded into the drive (:meth:`context`)
-            y = (w_out * gamma).sum(-1)
-            coef = w_out * (1.0 - gamma * gamma) if grad else None
-        elif self.kind == "mlp":
+        if self.kind == "mlp":
             hs = [np.tanh(drive)]
             for w, b in self.layers:
                 pre = (w[g] @ hs[-1][..., None])[..., 0]
