@@ -639,9 +639,12 @@ class _NumpySolver:
     :meth:`project`, :meth:`residuals`, the residual Jacobian, the Gauss–Newton iteration with its
     line search (the backtracks as one batch), the active-set solve (same working sets, null-space
     projector and multipliers) and the paper's update; a few dozen NumPy calls per iteration instead of
-    hundreds of torch ops. One change of order: ``A = Q₀R₀`` once per iteration, so each round's
-    least squares is on ``R₀`` (``H_u·6`` rows) instead of ``A``, by QR (NumPy's batched ``qr``; the
-    reference: ``torch.linalg.lstsq``). They agree to rounding (``tests/test_fast_solver.py``: 1e−10 in
+    hundreds of torch ops. Changes of order, none of the iterates: ``A = Q₀R₀`` once per iteration, so
+    each round's least squares is on ``R₀`` (``H_u·6`` rows) instead of ``A``, by QR (NumPy's batched
+    ``qr``; the reference: ``torch.linalg.lstsq``); a working set's system is solved on its rows only;
+    when no limit is working at the start and none blocks the free step ``−H⁻¹g₀`` (the usual case on
+    smooth paths), that step is the first and last round and is taken without the QRs; the projection
+    returns the box clip when it already meets the rate limits (then the sequential clip's result). They agree to rounding (``tests/test_fast_solver.py``: 1e−10 in
     U, Ŷ and J, the same active limits, iterations and convergence flags, on random problems with
     binding box, rate and output limits, B = 1 and B > 1, fixed legs, both solvers, arrays and ARX).
     """
