@@ -1,0 +1,276 @@
+"""Dead-zone training of a DRNN/HCDRNN :class:`~hcdrnn.models.PredictorArray` as explicit NumPy.
+
+The same rules as the eager :func:`~hcdrnn.optim.dead_zone_array_epoch` (cascade, errors e_p,
+:func:`~hcdrnn.optim.dead_zone_update` of all ``G`` networks per time step), with everything that
+does not change within an epoch prepared once, so one time step is a few NumPy calls per level:
+
+* Per stream, a workspace row ``w = [1, U, Y, Γ]``: the normalised forces ``u(t-n_u+1) … u(t+H_p-1)``,
+  the normalised poses (``n_y`` measured rows, then one row per level: its prediction, or the true
+  pose under teacher forcing) and the hidden outputs ``γ`` of every network.
+* Level ``k``'s inputs ``X_k`` are a gather of ``w`` (positions probed once from
+  :meth:`~hcdrnn.models.PredictorArray._level_inputs` with index-valued inputs); its prediction
+  ``ỹ(t+k+1) = extrapolation + σ_r·(skip term + W^o γ)`` is ``w[:, :end_k] @ Q_k``, where the constant
+  part of ``Q_k`` (extrapolation, skip term and bias, probed with a basis) is built once and its
+  ``σ_r W^o`` block is written at every step.
+* The context part of every network's ``S`` depends only on the state before the step, so it is one
+  batched product for all ``G`` networks; the HCDRNN's logistic map ``Z`` does not depend on the data,
+  so it is one ``(G, n)`` array shared by all streams, advanced with torch's operation order (the map
+  is chaotic: its bits must match).
+
+Weights and dead zones live in NumPy copies during the epoch and are written back into the member's
+parameters and the optimizer state at its end. The results equal the eager path's to rounding (the
+sums run in another order): float64 ~1e-13 relative after dozens of steps (tests/test_numpy_train.py).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from hcdrnn.errors import ConfigError
+from hcdrnn.models.array import PredictorArray, Windows
+from hcdrnn.models.drnn import DRNN, HCDRNN, Z_FLOOR
+from hcdrnn.optim.dead_zone import F_PRIME_FLOOR, DeadZone
+
+__all__ = ["numpy_epoch"]
+
+
+def _np(x: Tensor) -> np.ndarray:
+    return x.detach().cpu().numpy()
+
+
+class _Layout:
+    """Fixed index maps and constants of one array's cascade in the workspace ``w = [1, U, Y, Γ]``."""
+
+    def __init__(self, array: PredictorArray) -> None:
+        cfg = array.config
+        n_out, hp, n_f = cfg.n_outputs, cfg.hp, cfg.n_forces
+        n = array.member.config.hidden
+        self.hp, self.n_out, self.n = hp, n_out, n
+        self.n_u_rows = cfg.n_u - 1 + hp
+        self.u0 = 1
+        self.y0 = self.u0 + self.n_u_rows * n_f  # Y rows: n_y measured, then hp fed
+        self.fed0 = self.y0 + cfg.n_y * n_out
+        self.g0 = self.y0 + (cfg.n_y + hp) * n_out
+        self.size = self.g0 + hp * n_out * n
+        self.fixed = self.fed0  # [1, U, measured Y] are written from the windows at every step
+        positions = torch.arange(self.size, dtype=torch.float64)
+        u_pos = positions[self.u0 : self.y0].reshape(self.n_u_rows, n_f)
+        y_pos = positions[self.y0 : self.g0].reshape(cfg.n_y + hp, n_out)
+        self.shared = cfg.inputs == "all"  # the n_out networks of a level see the same X
+        idx = [array._level_inputs(y_pos[: cfg.n_y + k], u_pos, k).long().numpy() for k in range(hp)]  # (n_out, m)
+        self.idx = np.stack([i[:1] if self.shared else i for i in idx])  # (hp, J, m), J = 1 or n_out
+        self.q_const = self._affine_rows(array)  # (hp, size, n_out)
+        # positions of σ_r W^o in Q: level k, network j, neuron i -> row g0 + (k·n_out + j)·n + i, column j
+        g = np.arange(hp * n_out)
+        rows = self.g0 + g[:, None] * n + np.arange(n)
+        self.q_out_index = (g[:, None] // n_out, rows, g[:, None] % n_out)  # each (G, n)
+        self.ends = [self.g0 + (k + 1) * n_out * n for k in range(hp)]
+
+    def _affine_rows(self, array: PredictorArray) -> np.ndarray:
+        """``Q_k`` without the networks: extrapolation + σ_r·(w_skip·X + b_skip) as a linear map of ``w``
+        (probed with the basis of ``w``, row 0 the constant 1)."""
+        cfg = array.config
+        dtype = torch.float64
+        basis = torch.eye(self.size, dtype=dtype)
+        ub = basis[:, self.u0 : self.y0].reshape(self.size, self.n_u_rows, cfg.n_forces)
+        yb = basis[:, self.y0 : self.g0].reshape(self.size, cfg.n_y + self.hp, self.n_out)
+        ts = array.target_scale.to(dtype)
+        q = np.zeros((self.hp, self.size, self.n_out))
+        with torch.no_grad():
+            coeffs = array.extrapolation.to(dtype)
+            for k in range(self.hp):
+                y = yb[:, : cfg.n_y + k]
+                lin = torch.zeros(self.size, self.n_out, dtype=dtype)
+                if coeffs.numel():
+                    newest = y[:, y.shape[1] - coeffs.numel() :].flip(1)  # (size, d, n_out)
+                    lin = torch.einsum("d,sdj->sj", coeffs, newest)
+                if array.skip_weight is not None:
+                    x = array._level_inputs(y, ub, k)  # (size, n_out, m)
+                    lv = array.level(k)
+                    lin = lin + ts * (array.skip_weight[lv].to(dtype) * x).sum(-1)
+                    lin[0] += ts * array.skip_bias[lv].to(dtype)
+                q[k] = lin.numpy()
+        return q
+
+
+def _check(array: PredictorArray, optimizer: DeadZone) -> dict[str, float]:
+    member = array.member
+    if type(member) not in (DRNN, HCDRNN) or member.config.bias:
+        raise ConfigError(f"the NumPy dead-zone epoch trains DRNN/HCDRNN members without biases, got {type(member).__name__}")
+    if len(optimizer.param_groups) != 1:
+        raise ValueError("the NumPy dead-zone epoch trains one parameter group (one array)")
+    group = optimizer.param_groups[0]
+    if [id(p) for p in group["params"]] != [id(member.w_in), id(member.w_ctx), id(member.w_out)]:
+        raise ValueError("the optimizer does not hold this array's member weights")
+    return {k: float(group[k]) for k in ("lr_out", "lr_in", "lr_ctx", "lr_delta")}
+
+
+def _inputs(array: PredictorArray, windows: Windows, lay: _Layout, teacher_forcing: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The per-step fixed part of ``w`` ``(T, B, fixed | fed0+hp·n_out)`` and the normalised targets
+    ``(T, B, G)``, with the eager cascade's expressions (same bits)."""
+    with torch.no_grad():
+        ypast, useq = array._normalised_history(windows.pose_hist, windows.force_hist, windows.forces)
+        target = (windows.target - array.pose_mean) / array.pose_scale  # (B, T, H_p, n_out)
+        lead = ypast.shape[:2]
+        parts = [ypast.new_ones(*lead, 1), useq.flatten(-2), ypast.flatten(-2)]
+        if teacher_forcing:
+            parts.append(target.flatten(-2))
+        fixed = torch.cat(parts, -1).transpose(0, 1)
+    return np.ascontiguousarray(_np(fixed)), np.ascontiguousarray(_np(target.flatten(-2).transpose(0, 1)))
+
+
+class _Net:
+    """Weights, dead zones and recurrent state of the ``G`` networks during a NumPy epoch."""
+
+    def __init__(self, array: PredictorArray, optimizer: DeadZone, lay: _Layout, batch: int) -> None:
+        member = array.member
+        self.w_in, self.w_ctx, self.w_out = (_np(p).copy() for p in (member.w_in, member.w_ctx, member.w_out))
+        self.deltas = [_np(d).copy() for d in optimizer.group_deltas(optimizer.param_groups[0])]  # out, inp, ctx
+        dtype = self.w_in.dtype
+        g, n, v = self.w_ctx.shape
+        self.context = np.zeros((batch, g, n, v), dtype)  # Γ(t-1), newest first
+        self.hcdrnn = isinstance(member, HCDRNN)
+        if self.hcdrnn:
+            self.zeta = member.config.zeta
+            self.z = _np(member.z0).copy()  # (G, n): Z(t), the same in every stream
+            self.chaos = _np(member.chaos)[:, None]  # (G, 1)
+        self.ts_g = np.tile(_np(array.target_scale), lay.hp)[:, None]  # (G, 1): σ_r of network g
+        self.q = lay.q_const.astype(dtype)
+
+    def context_term(self, active: int) -> np.ndarray:
+        """Σ_k (W^D_ik − a Z_i) γ_i(t-k) of every network, ``(A, G, n)``."""
+        cw = self.w_ctx if not self.hcdrnn else self.w_ctx - (self.chaos * self.z)[..., None]
+        return (cw * self.context[:active]).sum(-1)
+
+    def advance(self, gamma: np.ndarray, active: int) -> None:
+        """Γ(t) from γ(t) (streams that ended dropped), and Z(t+1)."""
+        ctx = self.context[:active]
+        ctx[..., 1:] = ctx[..., :-1]
+        ctx[..., 0] = gamma
+        if self.hcdrnn:
+            z = self.zeta * self.z * (1.0 - self.z)
+            self.z = np.clip(z, Z_FLOOR, 1.0 - Z_FLOOR)
+
+
+def _cascade(net: _Net, lay: _Layout, w: np.ndarray, x_buf: np.ndarray, pred: np.ndarray, cterm: np.ndarray,
+             teacher_forcing: bool) -> None:
+    """Levels ``1..H_p`` of one time step for the ``A`` rows of ``w``: fills Γ in ``w``, the inputs
+    ``x_buf (A, H_p, J, m)`` and the predictions ``pred (A, H_p, n_out)``."""
+    hp, n_out, n = lay.hp, lay.n_out, lay.n
+    w_in = net.w_in.reshape(hp, n_out, n, -1)
+    q_idx = lay.q_out_index
+    net.q[q_idx] = net.ts_g * net.w_out  # σ_r W^o of every network
+    for k in range(hp):
+        x = w[:, lay.idx[k]]  # (A, J, m)
+        x_buf[:, k] = x
+        gam = w[:, lay.g0 + k * n_out * n : lay.ends[k]]  # (A, n_out·n), a view
+        if lay.shared:
+            np.matmul(x[:, 0], w_in[k].reshape(n_out * n, -1).T, out=gam)
+        else:
+            gam[...] = np.matmul(w_in[k], x[..., None])[..., 0].reshape(len(w), -1)
+        gam += cterm[:, k]
+        np.tanh(gam, out=gam)
+        out = w[:, lay.fed0 + k * n_out : lay.fed0 + (k + 1) * n_out] if not teacher_forcing else pred[:, k]
+        np.matmul(w[:, : lay.ends[k]], net.q[k, : lay.ends[k]], out=out)
+        if not teacher_forcing:
+            pred[:, k] = out
+
+
+def _update(net: _Net, lay: _Layout, e: np.ndarray, x: np.ndarray, gamma: np.ndarray, rates: dict[str, float]) -> None:
+    """:func:`~hcdrnn.optim.dead_zone_update` of all ``G`` networks from the ``A`` samples (their mean):
+    ``e (A, G)``, ``x (A, H_p, J, m)``, ``gamma (A, G, n)``; the context is Γ(t-1)."""
+    a = e.shape[0]
+    g, n, v = net.w_ctx.shape
+    ctx = net.context[:a]
+    d_out, d_inp, d_ctx = net.deltas
+    ae = np.abs(e)
+    g2 = gamma * gamma
+    f_prime = 1.0 - g2
+    f_min = np.maximum(f_prime.min(-1), F_PRIME_FLOOR)  # (A, G)
+    phi = net.w_out * f_prime  # (A, G, n)
+    den_o = 1.0 + g2.sum(-1)
+    gate_o = ae > d_out
+    c_o = np.where(gate_o, e / den_o, 0.0)  # (A, G)
+    x2 = (x * x).sum(-1)  # (A, H_p, J)
+    x2 = np.broadcast_to(x2, (a, lay.hp, lay.n_out)).reshape(a, g)
+    den_i = 1.0 + (phi * phi).sum(-1) * x2
+    gate_i = ae > d_inp
+    fe = f_min * e
+    c_i = np.where(gate_i, fe / den_i, 0.0)
+    den_d = 1.0 + phi * phi * (ctx * ctx).sum(-1)  # (A, G, n)
+    gate_d = ae[..., None] > d_ctx
+    c_d = np.where(gate_d, phi / den_d, 0.0) * fe[..., None]  # (A, G, n)
+    inv = 1.0 / a
+    # W^I: Σ_b coef_i φ Xᵀ, one product per level (A is the contraction)
+    cp = (c_i[..., None] * phi).reshape(a, lay.hp, -1)  # (A, H_p, [J·]n)
+    if lay.shared:
+        d_w_in = np.matmul(cp.transpose(1, 2, 0), x[:, :, 0].transpose(1, 0, 2))  # (H_p, n_out·n, m)
+    else:
+        cpj = cp.reshape(a, lay.hp, lay.n_out, n)
+        d_w_in = np.matmul(cpj.transpose(1, 2, 3, 0), x.transpose(1, 2, 0, 3))  # (H_p, n_out, n, m)
+    net.w_in += (2.0 * rates["lr_in"] * inv) * d_w_in.reshape(net.w_in.shape)
+    net.w_ctx += (2.0 * rates["lr_ctx"] * inv) * np.einsum("bgn,bgnv->gnv", c_d, ctx)
+    net.w_out += (2.0 * rates["lr_out"] * inv) * np.einsum("bg,bgn->gn", c_o, gamma)
+    k = 2.0 * rates["lr_delta"] * inv
+    d_out += k * np.where(gate_o, ae / den_o, 0.0).sum(0)
+    fa = f_min * ae
+    d_inp += k * np.where(gate_i, fa / den_i, 0.0).sum(0)
+    d_ctx += k * (np.where(gate_d, 1.0 / den_d, 0.0) * fa[..., None]).sum(0)
+
+
+def _write_back(array: PredictorArray, optimizer: DeadZone, net: _Net) -> None:
+    member = array.member
+    with torch.no_grad():
+        for p, w in zip((member.w_in, member.w_ctx, member.w_out), (net.w_in, net.w_ctx, net.w_out)):
+            p.copy_(torch.from_numpy(w))
+        for d, w in zip(optimizer.group_deltas(optimizer.param_groups[0]), net.deltas):
+            d.copy_(torch.from_numpy(w))
+
+
+def numpy_epoch(
+    array: PredictorArray, optimizer: DeadZone, windows: Windows, *, teacher_forcing: bool = False,
+    lengths: Sequence[int] | None = None,
+) -> Tensor:
+    """:func:`~hcdrnn.optim.dead_zone_array_epoch` in NumPy (the module docstring): the same arguments,
+    rules and result ``(G,)`` mean |e_p|; the member weights and the optimizer's dead zones are
+    updated at the end of the epoch."""
+    from hcdrnn.optim.array import _check_lengths
+
+    rates = _check(array, optimizer)
+    batch, steps = windows.forces.shape[:2]
+    ragged = lengths is not None
+    lengths = [steps] * batch if lengths is None else [int(n) for n in lengths]
+    _check_lengths(lengths, batch, steps)
+    lay = _Layout(array)
+    net = _Net(array, optimizer, lay, batch)
+    dtype = net.w_in.dtype
+    g = net.w_in.shape[0]
+    total = np.zeros(g, dtype)
+    run = lengths[0] if lengths else 0
+    if run:
+        fixed, target = _inputs(array, Windows(*(x[:, :run] for x in windows)), lay, teacher_forcing)
+        fixed, target = fixed.astype(dtype, copy=False), target.astype(dtype, copy=False)
+        w = np.zeros((batch, lay.size), dtype)
+        x_buf = np.zeros((batch, lay.hp, lay.idx.shape[1], lay.idx.shape[2]), dtype)
+        pred = np.zeros((batch, lay.hp, lay.n_out), dtype)
+        ts = net.ts_g[:, 0]
+        active = batch
+        for t in range(run):
+            while lengths[active - 1] <= t:
+                active -= 1
+            wa = w[:active]
+            wa[:, : fixed.shape[-1]] = fixed[t, :active]
+            cterm = net.context_term(active).reshape(active, lay.hp, -1)
+            _cascade(net, lay, wa, x_buf[:active], pred[:active], cterm, teacher_forcing)
+            e = (target[t, :active] - pred[:active].reshape(active, g)) / ts  # (A, G)
+            gamma = wa[:, lay.g0 :].reshape(active, g, lay.n)
+            _update(net, lay, e, x_buf[:active], gamma, rates)
+            net.advance(gamma, active)
+            total += np.abs(e).sum(0) if ragged else np.abs(e).mean(0)
+    _write_back(array, optimizer, net)
+    count = sum(lengths) if ragged else steps
+    return torch.from_numpy(total / max(count, 1)).to(windows.forces.device)
