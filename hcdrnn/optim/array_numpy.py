@@ -141,10 +141,10 @@ class _Net:
         self.ts_g = np.tile(_np(array.target_scale), lay.hp)[:, None]  # (G, 1): σ_r of network g
         self.q = lay.q_const.astype(dtype)
 
-    def context_term(self, active: int) -> np.ndarray:
-        """Σ_k (W^D_ik − a Z_i) γ_i(t-k) of every network, ``(A, G, n)``."""
+    def context_term(self, out: np.ndarray) -> None:
+        """Σ_k (W^D_ik − a Z_i) γ_i(t-k) of every network into ``out (A, G, n)``."""
         cw = self.w_ctx if not self.hcdrnn else self.w_ctx - (self.chaos * self.z)[..., None]
-        return (cw * self.context[:active]).sum(-1)
+        np.sum(cw * self.context[: len(out)], axis=-1, out=out)
 
     def advance(self, gamma: np.ndarray, active: int) -> None:
         """Γ(t) from γ(t) (streams that ended dropped), and Z(t+1)."""
@@ -156,70 +156,85 @@ class _Net:
             self.z = np.clip(z, Z_FLOOR, 1.0 - Z_FLOOR)
 
 
-def _cascade(net: _Net, lay: _Layout, w: np.ndarray, x_buf: np.ndarray, pred: np.ndarray, cterm: np.ndarray,
-             teacher_forcing: bool) -> None:
-    """Levels ``1..H_p`` of one time step for the ``A`` rows of ``w``: fills Γ in ``w``, the inputs
-    ``x_buf (A, H_p, J, m)`` and the predictions ``pred (A, H_p, n_out)``."""
-    hp, n_out, n = lay.hp, lay.n_out, lay.n
-    w_in = net.w_in.reshape(hp, n_out, n, -1)
-    q_idx = lay.q_out_index
-    net.q[q_idx] = net.ts_g * net.w_out  # σ_r W^o of every network
-    for k in range(hp):
-        x = w[:, lay.idx[k]]  # (A, J, m)
-        x_buf[:, k] = x
-        gam = w[:, lay.g0 + k * n_out * n : lay.ends[k]]  # (A, n_out·n), a view
+class _Views:
+    """Per-level views of the epoch's buffers for the first ``A`` streams (built when ``A`` changes):
+    the workspace ``w``, the inputs ``x (H_p, A, J, m)``, the context terms and the predictions."""
+
+    def __init__(self, net: _Net, lay: _Layout, w: np.ndarray, x: np.ndarray, pred: np.ndarray, active: int,
+                 teacher_forcing: bool) -> None:
+        hp, n_out, n = lay.hp, lay.n_out, lay.n
+        g = hp * n_out
+        self.w, self.x = w[:active], x[:, :active]
+        self.cterm = np.zeros((active, g, n), w.dtype)
+        w_in = net.w_in.reshape(hp, n_out, n, -1)
+        self.levels = []
+        for k in range(hp):
+            gam = self.w[:, lay.g0 + k * n_out * n : lay.ends[k]]
+            fed = self.w[:, lay.fed0 + k * n_out : lay.fed0 + (k + 1) * n_out]
+            weight = w_in[k].reshape(n_out * n, -1).T if lay.shared else w_in[k]
+            self.levels.append((lay.idx[k], self.x[k], gam, self.cterm.reshape(active, hp, -1)[:, k], weight,
+                                self.w[:, : lay.ends[k]], net.q[k, : lay.ends[k]], pred[:active, k] if teacher_forcing else fed))
+        self.pred = (pred[:active] if teacher_forcing else self.w[:, lay.fed0 : lay.g0]).reshape(active, g)
+        self.gamma = self.w[:, lay.g0 :].reshape(active, g, n)
+
+
+def _cascade(net: _Net, lay: _Layout, v: _Views) -> None:
+    """Levels ``1..H_p`` of one time step for the ``A`` rows of ``v.w``: fills Γ in ``w``, the inputs
+    ``v.x`` and the predictions ``v.pred``."""
+    net.q[lay.q_out_index] = net.ts_g * net.w_out  # σ_r W^o of every network
+    net.context_term(v.cterm)
+    w = v.w
+    for idx, x, gam, cterm, weight, head, q, out in v.levels:
+        np.take(w, idx, axis=1, out=x, mode="clip")  # (A, J, m); every index is valid
         if lay.shared:
-            np.matmul(x[:, 0], w_in[k].reshape(n_out * n, -1).T, out=gam)
+            np.matmul(x[:, 0], weight, out=gam)
         else:
-            gam[...] = np.matmul(w_in[k], x[..., None])[..., 0].reshape(len(w), -1)
-        gam += cterm[:, k]
+            gam[...] = np.matmul(weight, x[..., None])[..., 0].reshape(len(w), -1)
+        gam += cterm
         np.tanh(gam, out=gam)
-        out = w[:, lay.fed0 + k * n_out : lay.fed0 + (k + 1) * n_out] if not teacher_forcing else pred[:, k]
-        np.matmul(w[:, : lay.ends[k]], net.q[k, : lay.ends[k]], out=out)
-        if not teacher_forcing:
-            pred[:, k] = out
+        np.matmul(head, q, out=out)
 
 
 def _update(net: _Net, lay: _Layout, e: np.ndarray, x: np.ndarray, gamma: np.ndarray, rates: dict[str, float]) -> None:
     """:func:`~hcdrnn.optim.dead_zone_update` of all ``G`` networks from the ``A`` samples (their mean):
-    ``e (A, G)``, ``x (A, H_p, J, m)``, ``gamma (A, G, n)``; the context is Γ(t-1)."""
+    ``e (A, G)``, ``x (H_p, A, J, m)``, ``gamma (A, G, n)``; the context is Γ(t-1)."""
     a = e.shape[0]
     g, n, v = net.w_ctx.shape
     ctx = net.context[:a]
     d_out, d_inp, d_ctx = net.deltas
+    total = (lambda d: d[0]) if a == 1 else (lambda d: d.sum(0))  # noqa: E731  (over the samples)
     ae = np.abs(e)
     g2 = gamma * gamma
     f_prime = 1.0 - g2
     f_min = np.maximum(f_prime.min(-1), F_PRIME_FLOOR)  # (A, G)
     phi = net.w_out * f_prime  # (A, G, n)
+    phi2 = phi * phi
     den_o = 1.0 + g2.sum(-1)
     gate_o = ae > d_out
-    c_o = np.where(gate_o, e / den_o, 0.0)  # (A, G)
-    x2 = (x * x).sum(-1)  # (A, H_p, J)
+    x2 = (x * x).sum(-1).transpose(1, 0, 2)  # (A, H_p, J)
     x2 = np.broadcast_to(x2, (a, lay.hp, lay.n_out)).reshape(a, g)
-    den_i = 1.0 + (phi * phi).sum(-1) * x2
+    den_i = 1.0 + phi2.sum(-1) * x2
     gate_i = ae > d_inp
-    fe = f_min * e
-    c_i = np.where(gate_i, fe / den_i, 0.0)
-    den_d = 1.0 + phi * phi * (ctx * ctx).sum(-1)  # (A, G, n)
+    den_d = 1.0 + phi2 * (ctx * ctx).sum(-1)  # (A, G, n)
     gate_d = ae[..., None] > d_ctx
-    c_d = np.where(gate_d, phi / den_d, 0.0) * fe[..., None]  # (A, G, n)
     inv = 1.0 / a
+    fe, fa = f_min * e, f_min * ae
+    c_o = np.where(gate_o, e / den_o, 0.0)  # (A, G)
+    c_i = np.where(gate_i, fe / den_i, 0.0)
+    c_d = np.where(gate_d, phi / den_d, 0.0) * fe[..., None]  # (A, G, n)
     # W^I: Σ_b coef_i φ Xᵀ, one product per level (A is the contraction)
-    cp = (c_i[..., None] * phi).reshape(a, lay.hp, -1)  # (A, H_p, [J·]n)
+    cp = (c_i[..., None] * phi).reshape(a, lay.hp, -1).transpose(1, 2, 0)  # (H_p, [J·]n, A)
     if lay.shared:
-        d_w_in = np.matmul(cp.transpose(1, 2, 0), x[:, :, 0].transpose(1, 0, 2))  # (H_p, n_out·n, m)
+        d_w_in = np.matmul(cp, x[:, :, 0])  # (H_p, n_out·n, m)
     else:
-        cpj = cp.reshape(a, lay.hp, lay.n_out, n)
-        d_w_in = np.matmul(cpj.transpose(1, 2, 3, 0), x.transpose(1, 2, 0, 3))  # (H_p, n_out, n, m)
+        d_w_in = np.matmul(cp.reshape(lay.hp, lay.n_out, n, a), x.transpose(0, 2, 1, 3))  # (H_p, n_out, n, m)
     net.w_in += (2.0 * rates["lr_in"] * inv) * d_w_in.reshape(net.w_in.shape)
-    net.w_ctx += (2.0 * rates["lr_ctx"] * inv) * np.einsum("bgn,bgnv->gnv", c_d, ctx)
-    net.w_out += (2.0 * rates["lr_out"] * inv) * np.einsum("bg,bgn->gn", c_o, gamma)
+    net.w_ctx += (2.0 * rates["lr_ctx"] * inv) * total(c_d[..., None] * ctx)
+    net.w_out += (2.0 * rates["lr_out"] * inv) * total(c_o[..., None] * gamma)
     k = 2.0 * rates["lr_delta"] * inv
-    d_out += k * np.where(gate_o, ae / den_o, 0.0).sum(0)
-    fa = f_min * ae
-    d_inp += k * np.where(gate_i, fa / den_i, 0.0).sum(0)
-    d_ctx += k * (np.where(gate_d, 1.0 / den_d, 0.0) * fa[..., None]).sum(0)
+    d_out += k * total(np.where(gate_o, ae / den_o, 0.0))
+    d_inp += k * total(np.where(gate_i, fa / den_i, 0.0))
+    d_ctx += k * total(np.where(gate_d, 1.0 / den_d, 0.0) * fa[..., None])
 
 
 def _write_back(array: PredictorArray, optimizer: DeadZone, net: _Net) -> None:
@@ -255,21 +270,20 @@ def numpy_epoch(
         fixed, target = _inputs(array, Windows(*(x[:, :run] for x in windows)), lay, teacher_forcing)
         fixed, target = fixed.astype(dtype, copy=False), target.astype(dtype, copy=False)
         w = np.zeros((batch, lay.size), dtype)
-        x_buf = np.zeros((batch, lay.hp, lay.idx.shape[1], lay.idx.shape[2]), dtype)
+        x_buf = np.zeros((lay.hp, batch, *lay.idx.shape[1:]), dtype)
         pred = np.zeros((batch, lay.hp, lay.n_out), dtype)
         ts = net.ts_g[:, 0]
-        active = batch
+        active, views = batch, None
         for t in range(run):
             while lengths[active - 1] <= t:
                 active -= 1
-            wa = w[:active]
-            wa[:, : fixed.shape[-1]] = fixed[t, :active]
-            cterm = net.context_term(active).reshape(active, lay.hp, -1)
-            _cascade(net, lay, wa, x_buf[:active], pred[:active], cterm, teacher_forcing)
-            e = (target[t, :active] - pred[:active].reshape(active, g)) / ts  # (A, G)
-            gamma = wa[:, lay.g0 :].reshape(active, g, lay.n)
-            _update(net, lay, e, x_buf[:active], gamma, rates)
-            net.advance(gamma, active)
+            if views is None or len(views.w) != active:
+                views = _Views(net, lay, w, x_buf, pred, active, teacher_forcing)
+            views.w[:, : fixed.shape[-1]] = fixed[t, :active]
+            _cascade(net, lay, views)
+            e = (target[t, :active] - views.pred) / ts  # (A, G)
+            _update(net, lay, e, views.x, views.gamma, rates)
+            net.advance(views.gamma, active)
             total += np.abs(e).sum(0) if ragged else np.abs(e).mean(0)
     _write_back(array, optimizer, net)
     count = sum(lengths) if ragged else steps
