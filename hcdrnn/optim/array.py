@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 
 from hcdrnn.models.array import PredictorArray, Windows
+from hcdrnn.optim.array_numpy import check_lengths as _check_lengths, numpy_epoch
 from hcdrnn.optim.dead_zone import DeadZone, DeadZoneDeltas, DeadZoneTrace, DeadZoneWeights, dead_zone_update
 
 __all__ = ["compiled", "compiled_epoch", "compiled_step", "dead_zone_array_epoch", "dead_zone_array_step"]
@@ -58,7 +59,7 @@ def dead_zone_array_step(
 
 def dead_zone_array_epoch(
     array: PredictorArray, optimizer: DeadZone, windows: Windows, *, teacher_forcing: bool = False,
-    lengths: Sequence[int] | None = None, compiled: bool = False,
+    lengths: Sequence[int] | None = None, compiled: bool = False, numpy: bool = False,
 ) -> Tensor:
     """One pass over ``windows`` with fields ``(B, T, …)``: ``B`` streams (trajectories, or chunks
     of them) of ``T`` consecutive windows, the state carried along ``T`` from a fresh start.
@@ -75,12 +76,20 @@ def dead_zone_array_epoch(
     compiled
         Run each time step (cascade, errors and the update of all ``G`` networks) as one
         ``torch.compile``-d function (:func:`compiled_epoch`); eager (the reference) otherwise.
+    numpy
+        Run the epoch as explicit NumPy with the constants prepared once
+        (:func:`~hcdrnn.optim.array_numpy.numpy_epoch`; DRNN/HCDRNN members): the same rules, results
+        equal to the eager path's to rounding; the weights and dead zones are written back at the end.
 
     Returns
     -------
     (G,) mean |e_p| of each network over the epoch (the ``ē`` of :class:`~hcdrnn.optim.ChaosAnnealer`):
     over the time steps of the per-step batch mean (``lengths=None``), or over all valid samples.
     """
+    if compiled and numpy:
+        raise ValueError("dead_zone_array_epoch takes compiled or numpy, not both")
+    if numpy:
+        return numpy_epoch(array, optimizer, windows, teacher_forcing=teacher_forcing, lengths=lengths)
     if compiled:
         return compiled_epoch(array, optimizer, windows, teacher_forcing=teacher_forcing, lengths=lengths)
     state = array.initial_state(windows.forces.shape[:1])
@@ -104,13 +113,6 @@ def dead_zone_array_epoch(
         error, state = dead_zone_array_step(array, optimizer, window, state, teacher_forcing=teacher_forcing)
         total += error.abs().sum(0)
     return total / max(sum(lengths), 1)
-
-
-def _check_lengths(lengths: list[int], batch: int, steps: int) -> None:
-    if len(lengths) != batch or any(a < b for a, b in zip(lengths, lengths[1:])):
-        raise ValueError(f"lengths must give one non-increasing count per stream, got {lengths}")
-    if lengths and (lengths[0] > steps or lengths[-1] < 0):
-        raise ValueError(f"lengths must lie in [0, {steps}], got {lengths}")
 
 
 def _fused_step(

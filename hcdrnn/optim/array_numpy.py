@@ -35,7 +35,15 @@ from hcdrnn.models.array import PredictorArray, Windows
 from hcdrnn.models.drnn import DRNN, HCDRNN, Z_FLOOR
 from hcdrnn.optim.dead_zone import F_PRIME_FLOOR, DeadZone
 
-__all__ = ["numpy_epoch"]
+__all__ = ["check_lengths", "numpy_epoch"]
+
+
+def check_lengths(lengths: list[int], batch: int, steps: int) -> None:
+    """Raise ValueError unless ``lengths`` gives one non-increasing count in ``[0, steps]`` per stream."""
+    if len(lengths) != batch or any(a < b for a, b in zip(lengths, lengths[1:])):
+        raise ValueError(f"lengths must give one non-increasing count per stream, got {lengths}")
+    if lengths and (lengths[0] > steps or lengths[-1] < 0):
+        raise ValueError(f"lengths must lie in [0, {steps}], got {lengths}")
 
 
 def _np(x: Tensor) -> np.ndarray:
@@ -253,13 +261,11 @@ def numpy_epoch(
     """:func:`~hcdrnn.optim.dead_zone_array_epoch` in NumPy (the module docstring): the same arguments,
     rules and result ``(G,)`` mean |e_p|; the member weights and the optimizer's dead zones are
     updated at the end of the epoch."""
-    from hcdrnn.optim.array import _check_lengths
-
     rates = _check(array, optimizer)
     batch, steps = windows.forces.shape[:2]
     ragged = lengths is not None
     lengths = [steps] * batch if lengths is None else [int(n) for n in lengths]
-    _check_lengths(lengths, batch, steps)
+    check_lengths(lengths, batch, steps)
     lay = _Layout(array)
     net = _Net(array, optimizer, lay, batch)
     dtype = net.w_in.dtype

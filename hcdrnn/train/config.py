@@ -80,6 +80,11 @@ class TrainConfig(ModelConfig):
     # rounding; pays a compile of tens of seconds per process, so it helps long runs only
     # (docs/models.md "Training speed"; bench/bench_train.py measures both)
     compile: bool = False
+    # dead-zone members: run each training epoch as explicit NumPy (hcdrnn.optim.array_numpy), the
+    # same rules with the constants prepared once, weights equal to the eager ones to rounding; about
+    # 10x the eager updates/s at streams = 1 and 3x at 32 on the control array, no compile
+    # (bench/bench_train.py); compile = true takes precedence (its compiled dead-zone step)
+    numpy_dead_zone: bool = True
 
     def validate(self) -> None:
         if self.epochs < 0:

@@ -119,7 +119,7 @@ def train_epoch(trainer: Trainer, windows: Sequence[Windows], order: Sequence[in
         steps = w.forces.shape[1]
         if trainer.dead_zone:
             e = dead_zone_array_epoch(array, trainer.optimizer, w, teacher_forcing=cfg.teacher_forcing,
-                                      compiled=cfg.compile) * steps  # (G,)
+                                      **_dead_zone_backend(cfg)) * steps  # (G,)
             err_sum = e if err_sum is None else err_sum + e
             loss_sum += float((e / steps).pow(2).mean()) * steps  # (mean |e|)² proxy, network units
         else:
@@ -132,6 +132,11 @@ def train_epoch(trainer: Trainer, windows: Sequence[Windows], order: Sequence[in
             loss_sum += float(loss.detach()) * steps
         samples += steps
     return _finish_epoch(trainer, err_sum, loss_sum, samples)
+
+
+def _dead_zone_backend(cfg: TrainConfig) -> dict[str, bool]:
+    """The keyword of :func:`~hcdrnn.optim.dead_zone_array_epoch` that ``cfg`` selects (compile first)."""
+    return {"compiled": True} if cfg.compile else {"numpy": cfg.numpy_dead_zone}
 
 
 def _finish_epoch(trainer: Trainer, err_sum: Tensor | None, loss_sum: float, samples: int) -> dict[str, Any]:
@@ -155,7 +160,7 @@ def _train_epoch_streams(trainer: Trainer, windows: Sequence[Windows]) -> dict[s
         for start in range(0, len(chunks), cfg.streams):  # one batch unless cfg.chunk is set small
             batch, valid = stack_streams(chunks[start : start + cfg.streams])
             e = dead_zone_array_epoch(array, trainer.optimizer, batch, teacher_forcing=cfg.teacher_forcing, lengths=valid,
-                                      compiled=cfg.compile)
+                                      **_dead_zone_backend(cfg))
             n = sum(valid)
             err_sum = e * n if err_sum is None else err_sum + e * n
             loss_sum += float(e.pow(2).mean()) * n  # (mean |e|)² proxy, network units
