@@ -1,26 +1,29 @@
-"""Training throughput, eager against compiled (``[train] compile = true``), in one run.
+"""Training throughput, eager against NumPy (``[train] numpy_dead_zone``) and compiled (``[train]
+compile = true``), in one run.
 
 1. **Dead-zone steps** of the control array (the ``[model]`` of ``configs/hcdrnn_hp10.toml``: H_p = 10,
    six outputs, n = 7, all pose lags: G = 60 networks) at ``B`` streams: network-sample updates per
-   second (one dead-zone update of one network from one sample counts as one), from thread CPU time,
-   for :func:`~hcdrnn.optim.dead_zone_array_epoch` eager and compiled, the ratio, and the compile
-   time (wall and thread) of the compiled step's first call.
+   second (one dead-zone update of one network from one sample counts as one), from thread CPU time
+   (median of ``--repeats``), for :func:`~hcdrnn.optim.dead_zone_array_epoch` eager, NumPy and (with
+   ``--compiled``) compiled, the ratios, and the compile time (wall and thread) of the compiled
+   step's first call.
 2. With ``--data``: **epochs** of the config (``--epochs``, default 2) by
-   :func:`~hcdrnn.train.run_training` with TensorBoard (so the per-epoch figure is drawn), eager
-   then compiled, each split into training (``train_epoch``), evaluation of every split, logging
+   :func:`~hcdrnn.train.run_training` with TensorBoard (so the per-epoch figure is drawn), eager,
+   NumPy, then (with ``--compiled``) compiled, each split into training (``train_epoch``), evaluation of every split, logging
    (the figure included), and ``fit_skip`` (once per run), wall and thread CPU seconds. The
    compiled run's first epoch holds its compile.
 
 One thread (``torch.set_num_threads(1)``) unless ``--threads`` says otherwise. The timings wrap the
-functions by name in :mod:`hcdrnn.train.loop`, so the same script times an older checkout too.
+functions by name in :mod:`hcdrnn.train.loop`, so the epoch split times an older checkout too.
 
     python bench/bench_train.py [--streams 1 32] [--steps 200] [--data data/stewart.h5] [--epochs 2]
-                                [--config configs/hcdrnn_hp10.toml] [--no-compiled]
+                                [--config configs/hcdrnn_hp10.toml] [--compiled]
 """
 
 from __future__ import annotations
 
 import functools
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -56,26 +59,28 @@ def step_rates(config: dict, streams: list[int], steps: int, repeats: int, compi
     g = array.member.w_in.shape[0]
     print(f"{config['model_name']} {config['model']['member']}: G = {g} networks (H_p={array.config.hp}, "
           f"n={array.member.config.hidden}, m={array.config.n_inputs})")
+    paths = {"eager": {}, "numpy": {"numpy": True}}  # keywords of dead_zone_array_epoch
+    if compiled_too:
+        paths["compiled"] = {"compiled": True}
     for b in streams:
         w = random_windows(array, b, steps, seed=b)
         rates = {}
-        for compiled in (False, True) if compiled_too else (False,):
+        for name, kw in paths.items():
             opt = DeadZone(dead_zone_params(array.member))
-            kw = {"compiled": True} if compiled else {}  # (an older checkout has no such argument)
             start = clocks()
             dead_zone_array_epoch(array, opt, Windows(*(x[:, :2] for x in w)), **kw)  # warm-up / compile
             first = since(start)
-            best = float("inf")
+            times = []
             for _ in range(repeats):
                 start = clocks()
                 dead_zone_array_epoch(array, opt, w, **kw)
-                best = min(best, since(start)[1])
-            rates[compiled] = g * b * steps / best
-            extra = f"  first call {first[0]:.1f} s wall, {first[1]:.1f} s thread (the compile)" if compiled else ""
-            print(f"  B = {b:>3} {'compiled' if compiled else 'eager':<9} {rates[compiled]:>12,.0f} network-sample "
-                  f"updates/s ({best / steps * 1e3:.3f} ms/step){extra}")
-        if compiled_too:
-            print(f"  B = {b:>3} compiled / eager = {rates[True] / rates[False]:.2f}x")
+                times.append(since(start)[1])
+            mid = statistics.median(times)
+            rates[name] = g * b * steps / mid
+            extra = f"  first call {first[0]:.1f} s wall, {first[1]:.1f} s thread (the compile)" if name == "compiled" else ""
+            print(f"  B = {b:>3} {name:<9} {rates[name]:>12,.0f} network-sample updates/s "
+                  f"({mid / steps * 1e3:.3f} ms/step){extra}")
+        print(f"  B = {b:>3} " + ", ".join(f"{k} / eager = {rates[k] / rates['eager']:.2f}x" for k in rates if k != "eager"))
 
 
 class PhaseTimer:
@@ -107,13 +112,12 @@ class PhaseTimer:
             setattr(owner, name, fn)
 
 
-def epoch_split(config: dict, data: str, epochs: int, compiled: bool) -> None:
+def epoch_split(config: dict, data: str, epochs: int, mode: str) -> None:
     from hcdrnn.data import load_dataset
     from hcdrnn.train import loop
 
-    train_cfg = {**config["train"], "epochs": epochs}
-    if "compile" in train_cfg or compiled:
-        train_cfg["compile"] = compiled
+    train_cfg = {**config["train"], "epochs": epochs, "compile": mode == "compiled",
+                 "numpy_dead_zone": mode == "numpy"}
     cfg = {**config, "train": train_cfg}
     dataset = load_dataset(data)
     evaluator = "evaluate_splits" if hasattr(loop, "evaluate_splits") else "evaluate"
@@ -128,7 +132,6 @@ def epoch_split(config: dict, data: str, epochs: int, compiled: bool) -> None:
     c = timer.calls
     per_epoch = 1 if evaluator == "evaluate_splits" else 3  # evaluate: one call per split (train, val, test)
     first_eval = len(c["eval"]) - per_epoch * epochs  # select_initial's evaluation before epoch 1
-    mode = "compiled" if compiled else "eager"
     print(f"  {mode}: {epochs} epochs in {total[0]:.1f} s wall, {total[1]:.1f} s thread "
           f"(fit_skip {sum(x[0] for x in c.get('fit_skip', [])):.2f} s wall, "
           f"evaluation before epoch 1 {sum(x[0] for x in c['eval'][:first_eval]):.2f} s wall)")
@@ -145,10 +148,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", default="configs/hcdrnn_hp10.toml", help="run config (its [model] is benched)")
     p.add_argument("--streams", type=positive(int), nargs="+", default=[1, 32])
     p.add_argument("--steps", type=positive(int), default=200, help="time steps of the dead-zone runs")
-    p.add_argument("--repeats", type=positive(int), default=3, help="best of this many runs")
+    p.add_argument("--repeats", type=positive(int), default=3, help="median of this many runs")
     p.add_argument("--data", default=None, help="dataset for the epoch split (omit: step rates only)")
     p.add_argument("--epochs", type=positive(int), default=2)
-    p.add_argument("--no-compiled", action="store_true", help="eager only (e.g. an older checkout)")
+    p.add_argument("--compiled", action="store_true", help="also the compiled step (pays a compile of minutes)")
     p.add_argument("--threads", type=positive(int), default=1)
     args = p.parse_args(argv)
     try:
@@ -156,11 +159,11 @@ def main(argv: list[str] | None = None) -> int:
         file_cfg = load_toml(args.config)
         config = resolve_config(file_cfg.pop("model_name", "predictor_array"), file_cfg, {})
         print(f"torch {torch.__version__}, {args.threads} thread(s), {args.config}")
-        step_rates(config, args.streams, args.steps, args.repeats, not args.no_compiled)
+        step_rates(config, args.streams, args.steps, args.repeats, args.compiled)
         if args.data is not None:
             print(f"epochs of {args.config} on {args.data}:")
-            for compiled in (False, True) if not args.no_compiled else (False,):
-                epoch_split(config, args.data, args.epochs, compiled)
+            for mode in ("eager", "numpy", "compiled") if args.compiled else ("eager", "numpy"):
+                epoch_split(config, args.data, args.epochs, mode)
     except HcdrnnError as exc:
         return report(exc)
     return 0
