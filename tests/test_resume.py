@@ -1,16 +1,16 @@
 """Crash safety: SIGKILL a training run (at a random moment, or inside a checkpoint write), check that
 every checkpoint still loads, resume it and get bit for bit the weights of an uninterrupted run.
 
-The killed runs are real ``train.py`` subprocesses; the uninterrupted reference and the resumes run
-in this process through ``train.main`` (same code path, one thread, CPU).
+The killed runs are real processes that run ``train.main`` as ``train.py`` does, each forked from a
+server that has imported torch once for all of them (:func:`spawn`); the uninterrupted reference and
+the resumes run in this process through ``train.main`` (same code path, one thread, CPU).
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -51,22 +51,23 @@ def resume_cli(data: Path, out: Path) -> list[str]:
     return ["--data", str(data), "--resume", str(out / "last.pt"), "--logdir", str(out / "tb"), "--no-progress"]
 
 
-def spawn(argv: list[str], prelude: str = "") -> subprocess.Popen:
-    """``train.main(argv)`` in a fresh interpreter, after ``prelude`` (a hook) has run."""
-    code = f"import sys\nsys.path.insert(0, {str(ROOT)!r})\n{prelude}\nimport train\nsys.exit(train.main({argv!r}))\n"
-    return subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+# imported once by the fork server, before any run: what a fresh interpreter spends most of its start
+# on (torch._dynamo: torch's optimizers import it on first use); hcdrnn is not among them
+PRELOAD = ["torch", "torch._dynamo"]
 
 
-def wait_for(pred, proc: subprocess.Popen, timeout: float = 60.0, poll: float = 0.005) -> None:
-    end = time.monotonic() + timeout
-    while not pred():
-        if proc.poll() is not None:
-            _, err = proc.communicate()
-            pytest.fail(f"training exited early with {proc.returncode}: {err.decode()[-2000:]}")
-        if time.monotonic() > end:
-            proc.kill()
-            pytest.fail("training did not reach the expected point in time")
-        time.sleep(poll)
+def spawn(argv: list[str], log: Path, prelude: str = "") -> mp.Process:
+    """``train.main(argv)`` in a new process, after ``prelude`` (a hook) has run, its stdout and
+    stderr in ``log``. The process is forked from a server that holds only :data:`PRELOAD`: it
+    imports hcdrnn and ``train`` itself, after the hook, as a fresh interpreter would."""
+    code = (f"import os, sys\nfd = os.open({str(log)!r}, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)\n"
+            f"os.dup2(fd, 1)\nos.dup2(fd, 2)\nos.chdir({str(ROOT)!r})\nsys.path.insert(0, {str(ROOT)!r})\n"
+            f"{prelude}\nimport train\nsys.exit(train.main({argv!r}))\n")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(PRELOAD)  # no effect once the server runs
+    proc = ctx.Process(target=exec, args=(code, {"__name__": "__killed_run__"}))
+    proc.start()
+    return proc
 
 
 def all_checkpoints_load(out: Path) -> dict[str, dict]:
@@ -153,9 +154,7 @@ def test_sigkill_during_epoch_then_resume_is_bit_identical(setup, tmp_path, poin
     epoch of events is ahead of them, and the resumed run is the uninterrupted one bit for bit."""
     data, toml, ref = setup
     out = tmp_path / "killed"
-    proc = spawn(cli(data, toml, out), prelude=KILL_POINTS[point])
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == -signal.SIGKILL, err.decode()[-2000:]
+    run_killed(cli(data, toml, out), tmp_path / "killed.log", KILL_POINTS[point])
     ckpts = all_checkpoints_load(out)
     done = ckpts["last.pt"]["epoch"]
     assert done == (2 if point == "after-last-pt" else 1)
@@ -201,10 +200,14 @@ os.replace = _dying_replace
 """
 
 
-def run_killed(argv: list[str], prelude: str) -> None:
-    proc = spawn(argv, prelude=prelude)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == -signal.SIGKILL, err.decode()[-2000:]
+def run_killed(argv: list[str], log: Path, prelude: str) -> None:
+    """Run :func:`spawn`; it must die of SIGKILL."""
+    proc = spawn(argv, log, prelude)
+    proc.join(timeout=120)
+    if proc.exitcode is None:
+        proc.kill()
+        proc.join()
+    assert proc.exitcode == -signal.SIGKILL, log.read_text()[-2000:]
 
 
 @pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to name the file being written")
@@ -217,13 +220,13 @@ def test_kill_inside_checkpoint_writes_keeps_previous_checkpoint(setup, tmp_path
     TensorBoard scalars included (the four runs start within seconds of each other)."""
     data, toml, ref = setup
     out = tmp_path / "torn"
-    run_killed(cli(data, toml, out), die_in_write(".last.pt.", 2))
+    run_killed(cli(data, toml, out), tmp_path / "torn1.log", die_in_write(".last.pt.", 2))
     assert list(out.glob(".last.pt.*.tmp")), "the hook should have left a half-written temp file"
     assert all_checkpoints_load(out)["last.pt"]["epoch"] == 1  # the previous checkpoint, intact
-    run_killed(resume_cli(data, out), die_in_write(".pt.", 1))
+    run_killed(resume_cli(data, out), tmp_path / "torn2.log", die_in_write(".pt.", 1))
     assert list(out.glob(".*.pt.*.tmp")), "the hook should have left a half-written temp file"
     assert all_checkpoints_load(out)["last.pt"]["epoch"] == 1
-    run_killed(resume_cli(data, out), DIE_BEFORE_RENAME)
+    run_killed(resume_cli(data, out), tmp_path / "torn3.log", DIE_BEFORE_RENAME)
     assert list(out.glob(".last.pt.*.tmp")), "the complete temp file should be left unrenamed"
     assert all_checkpoints_load(out)["last.pt"]["epoch"] == 1
     assert train.main(resume_cli(data, out)) == 0
