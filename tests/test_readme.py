@@ -1,7 +1,7 @@
 """README.md runs: every ```python block is executed, every make/python command line is checked.
 
 Each Python block runs as it stands, in its own process from the repository root (so each must be
-self-contained), with one substitution: ``data/stewart.h5`` becomes a tiny generated dataset, so
+self-contained; the process is forked from a server that has imported torch), with one substitution: ``data/stewart.h5`` becomes a tiny generated dataset, so
 that the test needs neither the default dataset nor its minutes of simulation. A block that needs
 something this checkout lacks fails here, by design.
 
@@ -19,10 +19,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
-import os
 import re
 import shlex
-import subprocess
 import sys
 from pathlib import Path
 
@@ -149,22 +147,20 @@ def tiny_dataset(tmp_path_factory) -> Path:
 
 
 @pytest.mark.slow
-def test_every_readme_python_block_runs(tiny_dataset, tmp_path):
-    """All blocks side by side, each in its own process: exit status 0."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), "MPLBACKEND": "Agg"}
+def test_every_readme_python_block_runs(tiny_dataset, tmp_path, fork_python):
+    """All blocks side by side, each in its own process (``fork_python``: forked with torch imported,
+    with the Agg backend of matplotlib): exit status 0."""
     procs = {}
     for i, block in enumerate(python_blocks()):
-        script = tmp_path / f"block{i}.py"
-        script.write_text(block.replace("data/stewart.h5", str(tiny_dataset)), encoding="utf-8")
-        procs[i] = subprocess.Popen([sys.executable, str(script)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                                    stderr=subprocess.STDOUT, text=True)
+        code = block.replace("data/stewart.h5", str(tiny_dataset))
+        procs[i] = fork_python(code, tmp_path / f"block{i}.log", {"MPLBACKEND": "Agg"})
     failed = []
     for i, proc in procs.items():
-        try:
-            out, _ = proc.communicate(timeout=600)
-        except subprocess.TimeoutExpired:
+        proc.join(timeout=600)
+        if proc.exitcode is None:
             proc.kill()
-            out, _ = proc.communicate()
-        if proc.returncode != 0:
-            failed.append(f"README block {i}:\n{python_blocks()[i]}\n--- exit {proc.returncode}:\n{out[-3000:]}")
+            proc.join()
+        if proc.exitcode != 0:
+            out = (tmp_path / f"block{i}.log").read_text()
+            failed.append(f"README block {i}:\n{python_blocks()[i]}\n--- exit {proc.exitcode}:\n{out[-3000:]}")
     assert not failed, "\n\n".join(failed)

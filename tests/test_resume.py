@@ -2,8 +2,8 @@
 every checkpoint still loads, resume it and get bit for bit the weights of an uninterrupted run.
 
 The killed runs are real processes that run ``train.main`` as ``train.py`` does, each forked from a
-server that has imported torch once for all of them (:func:`spawn`); the uninterrupted reference and
-the resumes run in this process through ``train.main`` (same code path, one thread, CPU).
+server that has imported torch once for all of them (conftest's ``fork_python``); the uninterrupted
+reference and the resumes run in this process through ``train.main`` (same code path, one thread, CPU).
 """
 
 from __future__ import annotations
@@ -51,23 +51,9 @@ def resume_cli(data: Path, out: Path) -> list[str]:
     return ["--data", str(data), "--resume", str(out / "last.pt"), "--logdir", str(out / "tb"), "--no-progress"]
 
 
-# imported once by the fork server, before any run: what a fresh interpreter spends most of its start
-# on (torch._dynamo: torch's optimizers import it on first use); hcdrnn is not among them
-PRELOAD = ["torch", "torch._dynamo"]
-
-
-def spawn(argv: list[str], log: Path, prelude: str = "") -> mp.Process:
-    """``train.main(argv)`` in a new process, after ``prelude`` (a hook) has run, its stdout and
-    stderr in ``log``. The process is forked from a server that holds only :data:`PRELOAD`: it
-    imports hcdrnn and ``train`` itself, after the hook, as a fresh interpreter would."""
-    code = (f"import os, sys\nfd = os.open({str(log)!r}, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)\n"
-            f"os.dup2(fd, 1)\nos.dup2(fd, 2)\nos.chdir({str(ROOT)!r})\nsys.path.insert(0, {str(ROOT)!r})\n"
-            f"{prelude}\nimport train\nsys.exit(train.main({argv!r}))\n")
-    ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(PRELOAD)  # no effect once the server runs
-    proc = ctx.Process(target=exec, args=(code, {"__name__": "__killed_run__"}))
-    proc.start()
-    return proc
+def spawn(fork_python, argv: list[str], log: Path, prelude: str = "") -> mp.Process:
+    """``train.main(argv)`` in a new process (``fork_python``), after ``prelude`` (a hook) has run."""
+    return fork_python(f"import sys\n{prelude}\nimport train\nsys.exit(train.main({argv!r}))\n", log)
 
 
 def all_checkpoints_load(out: Path) -> dict[str, dict]:
@@ -149,12 +135,12 @@ KILL_POINTS = {
 
 @pytest.mark.parametrize("point", list(KILL_POINTS))
 @pytest.mark.slow
-def test_sigkill_during_epoch_then_resume_is_bit_identical(setup, tmp_path, point):
+def test_sigkill_during_epoch_then_resume_is_bit_identical(setup, tmp_path, point, fork_python):
     """SIGKILL at a named point of epoch 2, then resume at once: the checkpoints load, at most one
     epoch of events is ahead of them, and the resumed run is the uninterrupted one bit for bit."""
     data, toml, ref = setup
     out = tmp_path / "killed"
-    run_killed(cli(data, toml, out), tmp_path / "killed.log", KILL_POINTS[point])
+    run_killed(fork_python, cli(data, toml, out), tmp_path / "killed.log", KILL_POINTS[point])
     ckpts = all_checkpoints_load(out)
     done = ckpts["last.pt"]["epoch"]
     assert done == (2 if point == "after-last-pt" else 1)
@@ -200,9 +186,9 @@ os.replace = _dying_replace
 """
 
 
-def run_killed(argv: list[str], log: Path, prelude: str) -> None:
+def run_killed(fork_python, argv: list[str], log: Path, prelude: str) -> None:
     """Run :func:`spawn`; it must die of SIGKILL."""
-    proc = spawn(argv, log, prelude)
+    proc = spawn(fork_python, argv, log, prelude)
     proc.join(timeout=120)
     if proc.exitcode is None:
         proc.kill()
@@ -212,7 +198,7 @@ def run_killed(argv: list[str], log: Path, prelude: str) -> None:
 
 @pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to name the file being written")
 @pytest.mark.slow
-def test_kill_inside_checkpoint_writes_keeps_previous_checkpoint(setup, tmp_path):
+def test_kill_inside_checkpoint_writes_keeps_previous_checkpoint(setup, tmp_path, fork_python):
     """Three kills inside checkpoint writes, each restarted at once, then a resume: (1) half-way
     through the run's 2nd last.pt; (2) half-way through the first checkpoint the resumed run writes;
     (3) after the next resume's last.pt temp file is complete, before its rename. Each time every
@@ -220,13 +206,13 @@ def test_kill_inside_checkpoint_writes_keeps_previous_checkpoint(setup, tmp_path
     TensorBoard scalars included (the four runs start within seconds of each other)."""
     data, toml, ref = setup
     out = tmp_path / "torn"
-    run_killed(cli(data, toml, out), tmp_path / "torn1.log", die_in_write(".last.pt.", 2))
+    run_killed(fork_python, cli(data, toml, out), tmp_path / "torn1.log", die_in_write(".last.pt.", 2))
     assert list(out.glob(".last.pt.*.tmp")), "the hook should have left a half-written temp file"
     assert all_checkpoints_load(out)["last.pt"]["epoch"] == 1  # the previous checkpoint, intact
-    run_killed(resume_cli(data, out), tmp_path / "torn2.log", die_in_write(".pt.", 1))
+    run_killed(fork_python, resume_cli(data, out), tmp_path / "torn2.log", die_in_write(".pt.", 1))
     assert list(out.glob(".*.pt.*.tmp")), "the hook should have left a half-written temp file"
     assert all_checkpoints_load(out)["last.pt"]["epoch"] == 1
-    run_killed(resume_cli(data, out), tmp_path / "torn3.log", DIE_BEFORE_RENAME)
+    run_killed(fork_python, resume_cli(data, out), tmp_path / "torn3.log", DIE_BEFORE_RENAME)
     assert list(out.glob(".last.pt.*.tmp")), "the complete temp file should be left unrenamed"
     assert all_checkpoints_load(out)["last.pt"]["epoch"] == 1
     assert train.main(resume_cli(data, out)) == 0
