@@ -16,29 +16,45 @@ def single_thread():
     torch.set_num_threads(threads)
 
 
-# imported once by the fork server of ``fork_python``, before any process it forks: most of a fresh
-# interpreter's start (torch._dynamo: torch's optimizers import it on first use); never hcdrnn
-FORK_PRELOAD = ["torch", "torch._dynamo"]
-ROOT = Path(__file__).resolve().parents[1]
+class ForkedPython:
+    """Python scripts in new processes forked from one server that has imported :attr:`PRELOAD` (most
+    of a fresh interpreter's start; ``torch._dynamo``: torch's optimizers import it on first use).
+    A process starts in a fraction of a fresh interpreter's time and imports everything else
+    (hcdrnn included) itself, in the order its script does."""
 
+    PRELOAD = ["torch", "torch._dynamo"]
 
-@pytest.fixture(scope="session")
-def fork_python():
-    """``start(code, log, env=None) -> multiprocessing.Process``: ``code`` run as a script (its own
-    globals, ``__name__ == "__main__"``) in a new process, in the repository root (first on
-    ``sys.path``), with ``env`` added to its environment, its stdout and stderr in the file ``log``.
-    The process is forked from a server that holds only :data:`FORK_PRELOAD`: it starts in a fraction
-    of a fresh interpreter's time and imports everything else (hcdrnn included) itself, in the order
-    ``code`` does."""
-    ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(FORK_PRELOAD)
+    def __init__(self, root: Path):
+        self.root = root
+        self.ctx = mp.get_context("forkserver")
+        self.ctx.set_forkserver_preload(self.PRELOAD)
 
-    def start(code: str, log: Path, env: dict[str, str] | None = None) -> mp.Process:
-        run = (f"import os, sys\nfd = os.open({str(log)!r}, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)\n"
-               f"os.dup2(fd, 1)\nos.dup2(fd, 2)\nos.chdir({str(ROOT)!r})\nsys.path.insert(0, {str(ROOT)!r})\n"
-               f"os.environ.update({env or {}!r})\nexec(compile({code!r}, 'script', 'exec'), {{'__name__': '__main__'}})\n")
-        proc = ctx.Process(target=exec, args=(run, {}))
+    def start(self, code: str, log: Path, env: dict[str, str] | None = None, stdout: Path | None = None) -> mp.Process:
+        """Run ``code`` as a script (its own globals, ``__name__ == "__main__"``) from the repository
+        root (first on ``sys.path``), with ``env`` added to its environment, its stderr in the file
+        ``log``, its stdout there too or in the file ``stdout``."""
+        run = (f"import os, sys\nmode = os.O_WRONLY | os.O_CREAT | os.O_TRUNC\n"
+               f"os.dup2(os.open({str(log)!r}, mode), 2)\n"
+               f"os.dup2(os.open({str(stdout)!r}, mode) if {stdout is not None} else 2, 1)\n"
+               f"os.chdir({str(self.root)!r})\nsys.path.insert(0, {str(self.root)!r})\n"
+               f"os.environ.update({env or {}!r})\n"
+               f"exec(compile({code!r}, 'script', 'exec'), {{'__name__': '__main__'}})\n")
+        proc = self.ctx.Process(target=exec, args=(run, {}))
         proc.start()
         return proc
 
-    return start
+    @staticmethod
+    def wait(proc: mp.Process, timeout: float) -> int | None:
+        """``proc``'s exit status (negative: the signal that ended it); None if it ran past ``timeout``
+        seconds (then it is killed)."""
+        proc.join(timeout)
+        if proc.exitcode is None:
+            proc.kill()
+            proc.join()
+            return None
+        return proc.exitcode
+
+
+@pytest.fixture(scope="session")
+def fork_python() -> ForkedPython:
+    return ForkedPython(Path(__file__).resolve().parents[1])

@@ -3,9 +3,6 @@ produce nothing failing before any work (exit status 2, one line on stderr)."""
 
 import importlib
 import json
-import os
-import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
@@ -120,8 +117,10 @@ def test_check_checkpoints_takes_registry_identifiers_and_names_a_missing_contro
 
 
 @pytest.mark.slow
-def test_scripts_exit_2_in_real_processes(tmp_path):
-    """From the repository root, side by side: exit status 2, one stderr line, nothing written."""
+def test_scripts_exit_2_in_real_processes(tmp_path, tmp_path_factory, fork_python):
+    """From the repository root, side by side, each script run as ``__main__`` in its own process
+    (``fork_python``; tests/test_bad_input.py starts fresh interpreters): exit status 2, one stderr
+    line, nothing written."""
     (tmp_path / "file").write_text("")
     (tmp_path / "zoo").mkdir()
     commands = {
@@ -130,15 +129,26 @@ def test_scripts_exit_2_in_real_processes(tmp_path):
                   "--out", str(tmp_path / "run")],
         "evaluate": ["evaluate.py", "--checkpoints", str(tmp_path / "zoo"), "--out", str(tmp_path / "results")],
     }
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    procs = {k: subprocess.Popen([sys.executable, *c], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                                 stderr=subprocess.PIPE, text=True) for k, c in commands.items()}
+    logs = tmp_path_factory.mktemp("logs")
+    procs = {k: fork_python.start(_as_main(c), logs / f"{k}.err", stdout=logs / f"{k}.out")
+             for k, c in commands.items()}
     for name, proc in procs.items():
-        out, err = proc.communicate(timeout=120)
+        code = fork_python.wait(proc, timeout=120)
+        err = (logs / f"{name}.err").read_text()
         lines = err.strip().splitlines()
-        assert proc.returncode == 2, (name, proc.returncode, err)
+        assert code == 2, (name, code, err)
         assert len(lines) == 1 and lines[0].startswith("error: "), (name, err)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "zoo"]
+
+
+def _as_main(args: list[str]) -> str:
+    """Python code that runs ``python ARGS`` (``SCRIPT …`` or ``-m MODULE …``) as ``__main__`` does."""
+    if args[0] == "-m":
+        run = f"runpy.run_module({args[1]!r}, run_name='__main__', alter_sys=True)"
+        argv = [args[1], *args[2:]]
+    else:
+        run, argv = f"runpy.run_path({args[0]!r}, run_name='__main__')", args
+    return f"import runpy, sys\nsys.argv = {argv!r}\n{run}\n"
 
 
 # ------------------------------------------------------------------------------- --model MEMBER

@@ -153,14 +153,11 @@ def test_every_readme_python_block_runs(tiny_dataset, tmp_path, fork_python):
     procs = {}
     for i, block in enumerate(python_blocks()):
         code = block.replace("data/stewart.h5", str(tiny_dataset))
-        procs[i] = fork_python(code, tmp_path / f"block{i}.log", {"MPLBACKEND": "Agg"})
+        procs[i] = fork_python.start(code, tmp_path / f"block{i}.log", {"MPLBACKEND": "Agg"})
     failed = []
     for i, proc in procs.items():
-        proc.join(timeout=600)
-        if proc.exitcode is None:
-            proc.kill()
-            proc.join()
-        if proc.exitcode != 0:
+        code = fork_python.wait(proc, timeout=600)
+        if code != 0:
             out = (tmp_path / f"block{i}.log").read_text()
-            failed.append(f"README block {i}:\n{python_blocks()[i]}\n--- exit {proc.exitcode}:\n{out[-3000:]}")
+            failed.append(f"README block {i}:\n{python_blocks()[i]}\n--- exit {code}:\n{out[-3000:]}")
     assert not failed, "\n\n".join(failed)

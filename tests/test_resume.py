@@ -53,7 +53,7 @@ def resume_cli(data: Path, out: Path) -> list[str]:
 
 def spawn(fork_python, argv: list[str], log: Path, prelude: str = "") -> mp.Process:
     """``train.main(argv)`` in a new process (``fork_python``), after ``prelude`` (a hook) has run."""
-    return fork_python(f"import sys\n{prelude}\nimport train\nsys.exit(train.main({argv!r}))\n", log)
+    return fork_python.start(f"import sys\n{prelude}\nimport train\nsys.exit(train.main({argv!r}))\n", log)
 
 
 def all_checkpoints_load(out: Path) -> dict[str, dict]:
@@ -188,12 +188,8 @@ os.replace = _dying_replace
 
 def run_killed(fork_python, argv: list[str], log: Path, prelude: str) -> None:
     """Run :func:`spawn`; it must die of SIGKILL."""
-    proc = spawn(fork_python, argv, log, prelude)
-    proc.join(timeout=120)
-    if proc.exitcode is None:
-        proc.kill()
-        proc.join()
-    assert proc.exitcode == -signal.SIGKILL, log.read_text()[-2000:]
+    code = fork_python.wait(spawn(fork_python, argv, log, prelude), timeout=120)
+    assert code == -signal.SIGKILL, (code, log.read_text()[-2000:])
 
 
 @pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to name the file being written")
