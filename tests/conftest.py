@@ -58,3 +58,13 @@ class ForkedPython:
 @pytest.fixture(scope="session")
 def fork_python() -> ForkedPython:
     return ForkedPython(Path(__file__).resolve().parents[1])
+
+
+@pytest.fixture(scope="session")
+def ray_session():
+    """One local Ray (2 CPUs) for every test that needs one, shut down at the end of the session."""
+    ray = pytest.importorskip("ray")
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, logging_level="warning", log_to_driver=False)
+    yield ray
+    ray.shutdown()

@@ -225,7 +225,7 @@ TINY = {"study": {"scenarios": 3, "seed": 5, "duration": 0.08, "chunk": 2,
 
 
 @pytest.mark.slow
-def test_tiny_study_local_and_ray_give_identical_tables(tmp_path):
+def test_tiny_study_local_and_ray_give_identical_tables(tmp_path, request):
     study = mc.parse_study(TINY, "tiny.toml")
     local = mc.run_study(study, backend="local", max_concurrent=1, progress=False)
     assert len(local.task_seconds) == 4 and not local.errors
@@ -240,15 +240,8 @@ def test_tiny_study_local_and_ray_give_identical_tables(tmp_path):
         assert (tmp_path / "local" / name).exists()
     assert "<!-- monte-carlo -->" in (tmp_path / "local" / "REPORT.md").read_text()
 
-    ray = pytest.importorskip("ray")
-    started = not ray.is_initialized()
-    if started:
-        ray.init(num_cpus=2, include_dashboard=False, logging_level="warning", log_to_driver=False)
-    try:
-        remote = mc.run_study(study, backend="ray", max_concurrent=2, progress=False)
-    finally:
-        if started:
-            ray.shutdown()
+    request.getfixturevalue("ray_session")  # here: without Ray, the local half above has still run
+    remote = mc.run_study(study, backend="ray", max_concurrent=2, progress=False)
     assert not remote.errors
     mc.write_outputs(remote, tmp_path / "ray")
     for name in ("table7_monte_carlo.md", "table7_monte_carlo.csv", "monte_carlo_runs.csv", "monte_carlo_scenarios.csv"):

@@ -46,15 +46,6 @@ TASKS = {f"t{i}": {"seed": i, "n": 50 + i} for i in range(5)}
 LOCAL = [("local", 1), ("local", 2)]
 
 
-@pytest.fixture(scope="session")
-def ray_session():
-    ray = pytest.importorskip("ray")
-    if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, logging_level="warning", log_to_driver=False)
-    yield ray
-    ray.shutdown()
-
-
 def _run(backend, mc, fn, tasks, **kw):
     return run_tasks(fn, tasks, backend=backend, max_concurrent=mc, progress=False, **kw)
 

@@ -79,17 +79,9 @@ def test_local_sweep_writes_trials_and_ranked_summary(local_sweep):
 
 
 @pytest.mark.slow
-def test_ray_backend_gives_identical_metrics(local_sweep, data_file, tmp_path):
-    ray = pytest.importorskip("ray")
+def test_ray_backend_gives_identical_metrics(local_sweep, data_file, tmp_path, ray_session):
     path, out = local_sweep
-    started = not ray.is_initialized()
-    if started:
-        ray.init(num_cpus=2, include_dashboard=False, logging_level="warning", log_to_driver=False)
-    try:
-        ray_summary = run_sweep(path, data_file, tmp_path / "ray", backend="ray", max_concurrent=2, progress=False)
-    finally:
-        if started:
-            ray.shutdown()
+    ray_summary = run_sweep(path, data_file, tmp_path / "ray", backend="ray", max_concurrent=2, progress=False)
     local = pd.read_csv(out / "summary.csv", index_col="rank")[METRICS].set_index("id").sort_index()
     remote = ray_summary[METRICS].set_index("id").sort_index()
     pd.testing.assert_frame_equal(local, remote, check_exact=True, check_dtype=False)
