@@ -61,6 +61,7 @@ def test_evaluate_splits_equals_evaluate_per_split(dataset):
         torch.testing.assert_close(kept[0], ref, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow  # inductor generates and compiles C++: ~40 s on 2 cores without its cache on disk
 def test_compiled_dead_zone_step_gives_the_eager_weights(dataset, member="hcdrnn"):
     """float64: the compiled step (cascade, errors, update, streams that ended kept at weight 0) and
     the eager reference agree to 1e-12 after a whole pass."""
@@ -86,6 +87,7 @@ def test_compiled_dead_zone_step_gives_the_eager_weights(dataset, member="hcdrnn
     assert not torch.equal(array.member.w_in, a.member.w_in)  # it learned something
 
 
+@pytest.mark.slow  # as above: inductor, forward and backward graphs
 def test_compiled_autograd_step_gives_the_eager_gradients(dataset):
     """float64: a GRU array's loss and Adam step through the compiled cascade step equal eager to 1e-12."""
     array, train_w, _ = _setup(dataset, torch.float64, hp=2, member="gru", member_options={"hidden": 4})
