@@ -133,10 +133,10 @@ def test_scripts_exit_2_in_real_processes(tmp_path, tmp_path_factory, fork_pytho
     procs = {k: fork_python.start(_as_main(c), logs / f"{k}.err", stdout=logs / f"{k}.out")
              for k, c in commands.items()}
     for name, proc in procs.items():
-        code = fork_python.wait(proc, timeout=120)
+        status = fork_python.wait(proc, timeout=120)
         err = (logs / f"{name}.err").read_text()
         lines = err.strip().splitlines()
-        assert code == 2, (name, code, err)
+        assert status == 2, (name, status, err)
         assert len(lines) == 1 and lines[0].startswith("error: "), (name, err)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "zoo"]
 

@@ -1,9 +1,10 @@
 """README.md runs: every ```python block is executed, every make/python command line is checked.
 
 Each Python block runs as it stands, in its own process from the repository root (so each must be
-self-contained; the process is forked from a server that has imported torch), with one substitution: ``data/stewart.h5`` becomes a tiny generated dataset, so
-that the test needs neither the default dataset nor its minutes of simulation. A block that needs
-something this checkout lacks fails here, by design.
+self-contained; the process is forked from a server that has imported torch), with one
+substitution: ``data/stewart.h5`` becomes a tiny generated dataset, so that the test needs neither
+the default dataset nor its minutes of simulation. A block that needs something this checkout lacks
+fails here, by design.
 
 Command lines (in ```bash blocks and in inline code) that start with ``make`` or ``python`` are
 checked without running them (an inline span that only names a script or module, with no
@@ -156,8 +157,8 @@ def test_every_readme_python_block_runs(tiny_dataset, tmp_path, fork_python):
         procs[i] = fork_python.start(code, tmp_path / f"block{i}.log", {"MPLBACKEND": "Agg"})
     failed = []
     for i, proc in procs.items():
-        code = fork_python.wait(proc, timeout=600)
-        if code != 0:
+        status = fork_python.wait(proc, timeout=600)
+        if status != 0:
             out = (tmp_path / f"block{i}.log").read_text()
-            failed.append(f"README block {i}:\n{python_blocks()[i]}\n--- exit {code}:\n{out[-3000:]}")
+            failed.append(f"README block {i}:\n{python_blocks()[i]}\n--- exit {status}:\n{out[-3000:]}")
     assert not failed, "\n\n".join(failed)

@@ -188,8 +188,8 @@ os.replace = _dying_replace
 
 def run_killed(fork_python, argv: list[str], log: Path, prelude: str) -> None:
     """Run :func:`spawn`; it must die of SIGKILL."""
-    code = fork_python.wait(spawn(fork_python, argv, log, prelude), timeout=120)
-    assert code == -signal.SIGKILL, (code, log.read_text()[-2000:])
+    status = fork_python.wait(spawn(fork_python, argv, log, prelude), timeout=120)
+    assert status == -signal.SIGKILL, (status, log.read_text()[-2000:])
 
 
 @pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to name the file being written")
