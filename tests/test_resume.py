@@ -1,16 +1,16 @@
 """Crash safety: SIGKILL a training run (at a random moment, or inside a checkpoint write), check that
 every checkpoint still loads, resume it and get bit for bit the weights of an uninterrupted run.
 
-The killed runs are real ``train.py`` subprocesses; the uninterrupted reference and the resumes run
-in this process through ``train.main`` (same code path, one thread, CPU).
+The killed runs are real processes that run ``train.main`` as ``train.py`` does, each forked from a
+server that has imported torch once for all of them (conftest's ``fork_python``); the uninterrupted
+reference and the resumes run in this process through ``train.main`` (same code path, one thread, CPU).
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -51,22 +51,9 @@ def resume_cli(data: Path, out: Path) -> list[str]:
     return ["--data", str(data), "--resume", str(out / "last.pt"), "--logdir", str(out / "tb"), "--no-progress"]
 
 
-def spawn(argv: list[str], prelude: str = "") -> subprocess.Popen:
-    """``train.main(argv)`` in a fresh interpreter, after ``prelude`` (a hook) has run."""
-    code = f"import sys\nsys.path.insert(0, {str(ROOT)!r})\n{prelude}\nimport train\nsys.exit(train.main({argv!r}))\n"
-    return subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-
-
-def wait_for(pred, proc: subprocess.Popen, timeout: float = 60.0, poll: float = 0.005) -> None:
-    end = time.monotonic() + timeout
-    while not pred():
-        if proc.poll() is not None:
-            _, err = proc.communicate()
-            pytest.fail(f"training exited early with {proc.returncode}: {err.decode()[-2000:]}")
-        if time.monotonic() > end:
-            proc.kill()
-            pytest.fail("training did not reach the expected point in time")
-        time.sleep(poll)
+def spawn(fork_python, argv: list[str], log: Path, prelude: str = "") -> mp.Process:
+    """``train.main(argv)`` in a new process (``fork_python``), after ``prelude`` (a hook) has run."""
+    return fork_python.start(f"import sys\n{prelude}\nimport train\nsys.exit(train.main({argv!r}))\n", log)
 
 
 def all_checkpoints_load(out: Path) -> dict[str, dict]:
@@ -148,14 +135,12 @@ KILL_POINTS = {
 
 @pytest.mark.parametrize("point", list(KILL_POINTS))
 @pytest.mark.slow
-def test_sigkill_during_epoch_then_resume_is_bit_identical(setup, tmp_path, point):
+def test_sigkill_during_epoch_then_resume_is_bit_identical(setup, tmp_path, point, fork_python):
     """SIGKILL at a named point of epoch 2, then resume at once: the checkpoints load, at most one
     epoch of events is ahead of them, and the resumed run is the uninterrupted one bit for bit."""
     data, toml, ref = setup
     out = tmp_path / "killed"
-    proc = spawn(cli(data, toml, out), prelude=KILL_POINTS[point])
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == -signal.SIGKILL, err.decode()[-2000:]
+    run_killed(fork_python, cli(data, toml, out), tmp_path / "killed.log", KILL_POINTS[point])
     ckpts = all_checkpoints_load(out)
     done = ckpts["last.pt"]["epoch"]
     assert done == (2 if point == "after-last-pt" else 1)
@@ -201,15 +186,15 @@ os.replace = _dying_replace
 """
 
 
-def run_killed(argv: list[str], prelude: str) -> None:
-    proc = spawn(argv, prelude=prelude)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == -signal.SIGKILL, err.decode()[-2000:]
+def run_killed(fork_python, argv: list[str], log: Path, prelude: str) -> None:
+    """Run :func:`spawn`; it must die of SIGKILL."""
+    status = fork_python.wait(spawn(fork_python, argv, log, prelude), timeout=120)
+    assert status == -signal.SIGKILL, (status, log.read_text()[-2000:])
 
 
 @pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to name the file being written")
 @pytest.mark.slow
-def test_kill_inside_checkpoint_writes_keeps_previous_checkpoint(setup, tmp_path):
+def test_kill_inside_checkpoint_writes_keeps_previous_checkpoint(setup, tmp_path, fork_python):
     """Three kills inside checkpoint writes, each restarted at once, then a resume: (1) half-way
     through the run's 2nd last.pt; (2) half-way through the first checkpoint the resumed run writes;
     (3) after the next resume's last.pt temp file is complete, before its rename. Each time every
@@ -217,13 +202,13 @@ def test_kill_inside_checkpoint_writes_keeps_previous_checkpoint(setup, tmp_path
     TensorBoard scalars included (the four runs start within seconds of each other)."""
     data, toml, ref = setup
     out = tmp_path / "torn"
-    run_killed(cli(data, toml, out), die_in_write(".last.pt.", 2))
+    run_killed(fork_python, cli(data, toml, out), tmp_path / "torn1.log", die_in_write(".last.pt.", 2))
     assert list(out.glob(".last.pt.*.tmp")), "the hook should have left a half-written temp file"
     assert all_checkpoints_load(out)["last.pt"]["epoch"] == 1  # the previous checkpoint, intact
-    run_killed(resume_cli(data, out), die_in_write(".pt.", 1))
+    run_killed(fork_python, resume_cli(data, out), tmp_path / "torn2.log", die_in_write(".pt.", 1))
     assert list(out.glob(".*.pt.*.tmp")), "the hook should have left a half-written temp file"
     assert all_checkpoints_load(out)["last.pt"]["epoch"] == 1
-    run_killed(resume_cli(data, out), DIE_BEFORE_RENAME)
+    run_killed(fork_python, resume_cli(data, out), tmp_path / "torn3.log", DIE_BEFORE_RENAME)
     assert list(out.glob(".last.pt.*.tmp")), "the complete temp file should be left unrenamed"
     assert all_checkpoints_load(out)["last.pt"]["epoch"] == 1
     assert train.main(resume_cli(data, out)) == 0
