@@ -124,7 +124,8 @@ def _kill_at(module, name, nth, when="before", match=""):
 """
 
 KILL_POINTS = {
-    "mid-training": KILL_AT + '_kill_at("hcdrnn.optim.array", "dead_zone_array_step", 3)',  # 3rd dead-zone step
+    # the 3rd dead-zone update of the (default) NumPy epoch: weights changed only in its working copies
+    "mid-training": KILL_AT + '_kill_at("hcdrnn.optim.array_numpy", "_update", 3)',
     # inside the epoch's one batched evaluation of every split (evaluate_splits -> run_steps)
     "mid-evaluation": KILL_AT + '_kill_at("hcdrnn.train.fast", "run_steps", 1)',
     "events-not-flushed": KILL_AT + '_kill_at("hcdrnn.train.loop", "_log_epoch", 1, "after")',
