@@ -164,11 +164,15 @@ def record_closed_loop(array, plant, experiment: str, loop_iterations: int | Non
 
 
 def set_context(predictor, snap: Snapshot) -> None:
-    """Put the snapshot's context into an ``ArrayPredictor`` (in its dtype)."""
+    """Put the snapshot's context into an ``ArrayPredictor`` (in its dtype). With ``state="initial"`` the
+    state is the predictor's own initial state, as its ``observe`` sets it in the closed loop (the
+    snapshot's state holds the same values)."""
     cast = lambda t: t.detach().to(predictor.dtype).clone()  # noqa: E731
-    predictor.reset(1)
+    initial = predictor.state_mode == "initial"
+    if not initial or predictor.state is None:  # (a reset would also drop the cached initial state)
+        predictor.reset(1)
     predictor.pose_hist, predictor.force_hist = cast(snap.pose_hist), cast(snap.force_hist)
-    predictor.state = tree_map(cast, snap.state)
+    predictor.state = predictor._initial_state(1) if initial else tree_map(cast, snap.state)
 
 
 def pct(x: list[float], q: float) -> float:
@@ -206,14 +210,15 @@ def bench_horizon(path, array, args, kind, dtype, snaps, loop, loop_time, templa
     model_dtype = next(array.parameters()).dtype
     # the solvers, in the run dtype; the float64 scorer; IPOPT on the same weights
     run_array = array if dtype == model_dtype else copy.deepcopy(array).to(dtype)
-    pred = ArrayPredictor(run_array, dtype=None, hp=template.hp)  # the run dtype, as chosen by --dtype
+    mode = template.predictor.state_mode  # the recorded controller's: "initial" in the experiments
+    pred = ArrayPredictor(run_array, dtype=None, hp=template.hp, state=mode)  # the run dtype, as chosen by --dtype
     # (solver, cap, path): the fast path with the NumPy solver (True, the default), and the references of the
     # real-time iteration: the fast path with the torch solver ("torch") and autograd with it (False)
     configs = [("paper", k, True) for k in args.paper_iterations] + [("gauss_newton", k, True) for k in args.iterations]
     configs += [("gauss_newton", 1, "torch"), ("gauss_newton", 1, False)] if args.autograd_reference else []
     problems = {(s, k, f): variant(template, pred, s, k, **PATHS[f]) for s, k, f in configs}
     array64 = copy.deepcopy(array).double()
-    pred64 = ArrayPredictor(array64, hp=template.hp)
+    pred64 = ArrayPredictor(array64, hp=template.hp, state=mode)
     scorer = variant(template, pred64)
     jit = {"jit": True, "compiler": "shell", "jit_cleanup": True, "jit_options": {"flags": ["-O2"]}}
     ipopt = IpoptNMPC(array64, scorer, sym=args.ipopt_sym, tol=args.tol, max_iter=args.max_iter,
@@ -240,7 +245,8 @@ def bench_horizon(path, array, args, kind, dtype, snaps, loop, loop_time, templa
     series = {c: Series(c[0] + {True: "", "torch": ", torch solver", False: ", autograd"}[c[2]], c[1]) for c in configs}
     # first-step latency: a fresh predictor and problem (as a controller builds them), its first solve timed
     for c in configs:
-        fresh = variant(template, ArrayPredictor(run_array, dtype=None, hp=template.hp), c[0], c[1], **PATHS[c[2]])
+        fresh = variant(template, ArrayPredictor(run_array, dtype=None, hp=template.hp, state=mode), c[0], c[1],
+                        **PATHS[c[2]])
         s = picked[0]
         set_context(fresh.predictor, s)
         t0 = time.perf_counter()
@@ -257,11 +263,11 @@ def bench_horizon(path, array, args, kind, dtype, snaps, loop, loop_time, templa
 
     def run_once(s: Snapshot, record: bool) -> None:
         nonlocal cost_check, infeasible
-        set_context(pred, s)
         set_context(pred64, s)
         R64, u64 = s.reference.double(), s.u_prev.double()
         guess = s.guess.to(dtype)
         for c, prob in problems.items():
+            set_context(pred, s)  # fresh histories for each solver: none reuses the context another built
             t0, c0 = time.perf_counter(), time.thread_time()
             res = prob.solve(s.reference.to(dtype), s.u_prev.to(dtype), guess)
             dt, dc = time.perf_counter() - t0, time.thread_time() - c0

@@ -656,6 +656,7 @@ class _NumpySolver:
         self.u_min, self.u_max, self.du_max = to(b["u_min"]), to(b["u_max"]), to(b["du_max"])
         self.y_min, self.y_max = to(b["y_min"]), to(b["y_max"])
         self.held = ~b["free"].numpy()  # (6,) legs held at u(t−1)
+        self.any_held = bool(self.held.any())
         self.seed = b["seed"]  # ∂F/∂U (H_p·6, H_u·6)
         self.idx = np.minimum(np.arange(problem.hp), problem.hu - 1)  # expand: rows of U per predictor row
         self.dtype = self.u_min.dtype
@@ -694,11 +695,11 @@ class _NumpySolver:
 
     def project(self, U: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """:meth:`NMPCProblem.project` of ``U (..., B, H_u, 6)``."""
-        hold = self.held.any() or bool(np.isnan(U).any())  # else the where below is the identity
+        hold = self.any_held or bool(np.isnan(U).any())  # else the where below is the identity
         if not hold:  # the box clip is the answer when it meets the rate limits (then each row's interval holds it)
             boxed = np.minimum(np.maximum(U, self.u_min), self.u_max)
-            first = np.abs(boxed[..., :1, :] - u_prev[..., None, :])
-            if (first <= self.du_max).all() and (np.abs(np.diff(boxed, axis=-2)) <= self.du_max).all():
+            steps = np.diff(boxed, axis=-2, prepend=np.broadcast_to(u_prev[..., None, :], (*boxed.shape[:-2], 1, 6)))
+            if (np.abs(steps) <= self.du_max).all():
                 if U.shape[:-2] == u_prev.shape[:-1]:
                     return boxed
                 return np.broadcast_to(boxed, np.broadcast_shapes(U.shape, u_prev.shape[:-1] + (1, 6))).copy()
