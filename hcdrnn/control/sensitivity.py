@@ -14,8 +14,12 @@ sequence ``Z = [ỹ(t−n_y+1) … ỹ(t+H_p−1); u(t−n_u+1) … u(t+H_p−1)
 levels' predictions, past and planned forces). The selection, the members' input weights, the skip
 term, the extrapolation and the target scale are folded once into one matrix per level,
 ``R_k = [W_k M_k; ext_k + σ_r ∘ w_skip,k M_k]``, so a level is ``R_k Z`` (the members' drive and the
-affine part), the member's own nonlinearity on the drive (:func:`_member_head`), and the same for the
-tangents ``R_k ∂Z/∂U`` (the nonlinearity's gradient ``coef`` contracts the drive's tangents). The
+affine part), the member's own nonlinearity on the drive. ``R_k`` is split once by the parts of ``Z``:
+the measured history and the bias give one vector per solve (with the recurrent state's context term,
+cached apart, :meth:`ArrayLinearisation.state_terms`), the planned forces one product per call, the
+earlier levels' predictions the only part the recursion fills. The tangents of all levels then solve
+one strictly lower block-triangular system (level k's drive gradient ``coef`` times its rows on the
+earlier predictions), by block forward substitution. The
 matrices come from probing the array's own (linear) ``_level_inputs`` and ``_extrapolate`` with a
 basis, so the layout is the array's, whatever ``n_y``, ``n_u`` and ``inputs``. Members: DRNN,
 HCDRNN, MLP, GRU; any other member has no fast path (the predictor falls back to autograd).
@@ -128,7 +132,7 @@ class ArrayLinearisation:
         # level k reads the predictions of levels 0..k−1 only (its later columns meet zeros in Z)
         self.pred_rows = [r[:, ny6 : ny6 + 6 * k].T.copy() for k, r in enumerate(self.rows)]
         width, hp6 = 6 * self.K + 6, 6 * self.hp
-        earlier = np.zeros((self.hp, width, hp6))  # R_k on the predictions, as one strictly lower block triangle
+        earlier = np.zeros((self.hp, width, hp6), dtype=stacked.dtype)  # R_k on the predictions: a strictly lower block triangle
         for k, r in enumerate(self.rows):
             earlier[k, :, : 6 * k] = r[:, ny6 : ny6 + 6 * k]
         self.earlier_drive = earlier[:, : 6 * self.K].reshape(self.hp, 6, self.K, hp6)
