@@ -644,7 +644,8 @@ class _NumpySolver:
     ``qr``; the reference: ``torch.linalg.lstsq``); a working set's system is solved on its rows only;
     when no limit is working at the start and none blocks the free step ``−H⁻¹g₀`` (the usual case on
     smooth paths), that step is the first and last round and is taken without the QRs; the projection
-    returns the box clip when it already meets the rate limits (then the sequential clip's result). They agree to rounding (``tests/test_fast_solver.py``: 1e−10 in
+    returns the box clip when it already meets the rate limits (then the sequential clip's result).
+    They agree to rounding (``tests/test_fast_solver.py``: 1e−10 in
     U, Ŷ and J, the same active limits, iterations and convergence flags, on random problems with
     binding box, rate and output limits, B = 1 and B > 1, fixed legs, both solvers, arrays and ARX).
     """
@@ -826,10 +827,10 @@ class _NumpySolver:
         for _ in range(rounds):
             work = state != 0
             if work.any():
-                GC, P, dp = self._working_set(work, np.where(state < 0, lo, np.where(state > 0, hi, 0.0)))
+                multipliers, P, dp = self._working_set(work, np.where(state < 0, lo, np.where(state > 0, hi, 0.0)))
                 RP, b = R0 @ P, b0 + (R0 @ dp[..., None])[..., 0]
             else:  # no working rows (in every batch row): P = I, δ_p = 0 and no multipliers
-                GC, P, dp, RP, b = None, self.eye, np.zeros((batch, n), dtype=dt), R0, b0
+                multipliers, P, dp, RP, b = None, self.eye, np.zeros((batch, n), dtype=dt), R0, b0
             # y = argmin ‖R₀ P y + b₀ + R₀ δ_p‖² + λ‖y‖², by QR of the stacked system
             Q1, R1 = np.linalg.qr(np.concatenate([RP, lm], 1))
             rhs = -(Q1.transpose(0, 2, 1) @ np.concatenate([b[..., None], zeros], 1))
@@ -849,7 +850,7 @@ class _NumpySolver:
             hit = (diag == block[:, None]) & blocked[:, None]
             state = np.where(hit, np.where(q < 0, -1, 1), state)
             grad = g0 + (H @ delta[..., None])[..., 0]
-            wrong = np.zeros((batch, 2 * n), dtype=dt) if GC is None else state * GC(grad)  # > 0: wrongly signed
+            wrong = np.zeros((batch, 2 * n), dtype=dt) if multipliers is None else state * multipliers(grad)  # > 0: wrong sign
             drop = wrong.argmax(1)
             worst = wrong[np.arange(batch), drop]
             check = ~blocked & ~done
