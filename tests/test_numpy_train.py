@@ -122,3 +122,60 @@ def test_train_config_numpy_dead_zone_trains_like_eager(dataset, tmp_path):
         hist.append(run_training(cfg, dataset, tmp_path / str(numpy), tmp_path / f"tb{numpy}", progress=False))
     for key in ("train_mse", "val_mse", "test_mse", "train_loss"):
         assert hist[1][key] == pytest.approx(hist[0][key], rel=1e-4), key
+
+
+def _ragged(windows, counts):
+    """The trajectories cut to ``counts`` steps (ragged lengths, not sorted)."""
+    return [Windows(*(x[:, :c] for x in w)) for w, c in zip(windows, counts)]
+
+
+@pytest.mark.parametrize("member,inputs", [(m, i) for m in ("drnn", "hcdrnn") for i in ("all", "own")])
+def test_numpy_predict_equals_torch_float64(dataset, member, inputs):
+    """The NumPy forward pass gives run_steps' predictions (B = 3 ragged streams, fresh state) to 1e-12
+    relative; with ``lengths`` the steps inside each length are the same and the rest hold the pose mean."""
+    from hcdrnn.optim.array_numpy import numpy_predict
+    from hcdrnn.train.fast import run_steps
+
+    array, windows = _array(dataset, torch.float64, member=member, inputs=inputs)
+    batch, lengths = stack_streams(_ragged(windows, [50, 37, 9]))
+    with torch.no_grad():
+        ref = run_steps(array.eval(), batch)  # (B, T, H_p, n_out)
+    torch.testing.assert_close(numpy_predict(array, batch), ref, rtol=1e-12, atol=1e-12)
+    cut = numpy_predict(array, batch, lengths=lengths)
+    for b, n in enumerate(lengths):
+        torch.testing.assert_close(cut[b, :n], ref[b, :n], rtol=1e-12, atol=1e-12)
+        assert torch.equal(cut[b, n:], array.pose_mean.expand_as(cut[b, n:]))
+
+
+@pytest.mark.parametrize("member,inputs", [("drnn", "own"), ("hcdrnn", "all"), ("hcdrnn", "own")])
+@pytest.mark.parametrize("streams", [1, 2])
+def test_evaluate_splits_numpy_equals_torch_float32(dataset, member, inputs, streams):
+    """float32 (the training dtype): evaluate_splits with ``numpy`` gives the torch pass's MSE tables and
+    kept predictions to float32 rounding, over three splits of ragged trajectories (one split empty)."""
+    from hcdrnn.train.fast import evaluate_splits
+
+    array, windows = _array(dataset, torch.float32, member=member, inputs=inputs)
+    traj = _ragged((windows * 2)[:6], [44, 60, 13, 60, 27, 51])
+    splits = (traj[:3], traj[3:], [])
+    keep = [(0, 0), (1, 2)]
+    ref_tables, ref_kept = evaluate_splits(array, splits, streams, keep=keep)
+    tables, kept = evaluate_splits(array, splits, streams, keep=keep, numpy=True)
+    assert tables[2] is None and ref_tables[2] is None
+    for got, ref in zip(tables[:2] + kept, ref_tables[:2] + ref_kept):
+        assert got.shape == ref.shape
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-7)
+
+
+def test_numpy_predict_other_members(dataset):
+    """A GRU member has no NumPy pass: numpy_predict refuses it, evaluate_splits falls back to torch."""
+    from hcdrnn.optim.array_numpy import numpy_predict
+    from hcdrnn.train.fast import evaluate_splits
+
+    _, windows = _array(dataset, torch.float32, member="drnn")
+    gru = build_model("predictor_array", hp=3, n_y=3, n_u=2, member="gru")
+    with pytest.raises(ConfigError, match="DRNN/HCDRNN"):
+        numpy_predict(gru, windows[0])
+    splits = (windows[:2], windows[2:3])
+    ref, _ = evaluate_splits(gru, splits)
+    got, _ = evaluate_splits(gru, splits, numpy=True)
+    assert all(torch.equal(a, b) for a, b in zip(got, ref))

@@ -24,7 +24,7 @@ sums run in another order): float64 ~1e-13 relative after dozens of steps (tests
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -35,7 +35,13 @@ from hcdrnn.models.array import PredictorArray, Windows
 from hcdrnn.models.drnn import DRNN, HCDRNN, Z_FLOOR
 from hcdrnn.optim.dead_zone import F_PRIME_FLOOR, DeadZone
 
-__all__ = ["check_lengths", "numpy_epoch"]
+__all__ = ["check_lengths", "numpy_epoch", "numpy_predict", "numpy_supported"]
+
+
+def numpy_supported(array: PredictorArray) -> bool:
+    """Whether the NumPy cascade runs ``array``: a DRNN/HCDRNN member without biases."""
+    member = array.member
+    return type(member) in (DRNN, HCDRNN) and not member.config.bias
 
 
 def check_lengths(lengths: list[int], batch: int, steps: int) -> None:
@@ -107,7 +113,7 @@ class _Layout:
 
 def _check(array: PredictorArray, optimizer: DeadZone) -> dict[str, float]:
     member = array.member
-    if type(member) not in (DRNN, HCDRNN) or member.config.bias:
+    if not numpy_supported(array):
         raise ConfigError(f"the NumPy dead-zone epoch trains DRNN/HCDRNN members without biases, got {type(member).__name__}")
     if len(optimizer.param_groups) != 1:
         raise ValueError("the NumPy dead-zone epoch trains one parameter group (one array)")
@@ -132,12 +138,14 @@ def _inputs(array: PredictorArray, windows: Windows, lay: _Layout, teacher_forci
 
 
 class _Net:
-    """Weights, dead zones and recurrent state of the ``G`` networks during a NumPy epoch."""
+    """Weights, dead zones (with ``optimizer``) and recurrent state of the ``G`` networks during a
+    NumPy epoch or forward pass."""
 
-    def __init__(self, array: PredictorArray, optimizer: DeadZone, lay: _Layout, batch: int) -> None:
+    def __init__(self, array: PredictorArray, lay: _Layout, batch: int, optimizer: DeadZone | None = None) -> None:
         member = array.member
         self.w_in, self.w_ctx, self.w_out = (_np(p).copy() for p in (member.w_in, member.w_ctx, member.w_out))
-        self.deltas = [_np(d).copy() for d in optimizer.group_deltas(optimizer.param_groups[0])]  # out, inp, ctx
+        if optimizer is not None:
+            self.deltas = [_np(d).copy() for d in optimizer.group_deltas(optimizer.param_groups[0])]  # out, inp, ctx
         dtype = self.w_in.dtype
         g, n, v = self.w_ctx.shape
         self.context = np.zeros((batch, g, n, v), dtype)  # Γ(t-1), newest first
@@ -254,6 +262,41 @@ def _write_back(array: PredictorArray, optimizer: DeadZone, net: _Net) -> None:
             d.copy_(torch.from_numpy(w))
 
 
+def _lengths(windows: Windows, lengths: Sequence[int] | None) -> list[int]:
+    batch, steps = windows.forces.shape[:2]
+    out = [steps] * batch if lengths is None else [int(n) for n in lengths]
+    check_lengths(out, batch, steps)
+    return out
+
+
+def _run(net: _Net, lay: _Layout, fixed: np.ndarray, lengths: list[int], teacher_forcing: bool) -> Iterator[_Views]:
+    """The cascade over time steps ``0 … lengths[0]-1`` of the streams still running (``lengths``
+    non-increasing): yields each step's views after :func:`_cascade`; on resumption advances the
+    state (so an update between the two sees Γ(t-1))."""
+    dtype = net.w_in.dtype
+    batch = len(lengths)
+    w = np.zeros((batch, lay.size), dtype)
+    x_buf = np.zeros((lay.hp, batch, *lay.idx.shape[1:]), dtype)
+    pred = np.zeros((batch, lay.hp, lay.n_out), dtype)
+    active, views = batch, None
+    for t in range(lengths[0] if lengths else 0):
+        while lengths[active - 1] <= t:
+            active -= 1
+        if views is None or len(views.w) != active:
+            views = _Views(net, lay, w, x_buf, pred, active, teacher_forcing)
+        views.w[:, : fixed.shape[-1]] = fixed[t, :active]
+        _cascade(net, lay, views)
+        yield views
+        net.advance(views.gamma, active)
+
+
+def _prepared(array: PredictorArray, windows: Windows, lay: _Layout, run: int, teacher_forcing: bool,
+              dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_inputs` of the first ``run`` steps in ``dtype``."""
+    fixed, target = _inputs(array, Windows(*(x[:, :run] for x in windows)), lay, teacher_forcing)
+    return fixed.astype(dtype, copy=False), target.astype(dtype, copy=False)
+
+
 def numpy_epoch(
     array: PredictorArray, optimizer: DeadZone, windows: Windows, *, teacher_forcing: bool = False,
     lengths: Sequence[int] | None = None,
@@ -262,35 +305,41 @@ def numpy_epoch(
     rules and result ``(G,)`` mean |e_p|; the member weights and the optimizer's dead zones are
     updated at the end of the epoch."""
     rates = _check(array, optimizer)
-    batch, steps = windows.forces.shape[:2]
+    steps = windows.forces.shape[1]
     ragged = lengths is not None
-    lengths = [steps] * batch if lengths is None else [int(n) for n in lengths]
-    check_lengths(lengths, batch, steps)
+    lengths = _lengths(windows, lengths)
     lay = _Layout(array)
-    net = _Net(array, optimizer, lay, batch)
-    dtype = net.w_in.dtype
-    g = net.w_in.shape[0]
-    total = np.zeros(g, dtype)
-    run = lengths[0] if lengths else 0
-    if run:
-        fixed, target = _inputs(array, Windows(*(x[:, :run] for x in windows)), lay, teacher_forcing)
-        fixed, target = fixed.astype(dtype, copy=False), target.astype(dtype, copy=False)
-        w = np.zeros((batch, lay.size), dtype)
-        x_buf = np.zeros((lay.hp, batch, *lay.idx.shape[1:]), dtype)
-        pred = np.zeros((batch, lay.hp, lay.n_out), dtype)
+    net = _Net(array, lay, len(lengths), optimizer)
+    total = np.zeros(net.w_in.shape[0], net.w_in.dtype)
+    if lengths and lengths[0]:
+        fixed, target = _prepared(array, windows, lay, lengths[0], teacher_forcing, net.w_in.dtype)
         ts = net.ts_g[:, 0]
-        active, views = batch, None
-        for t in range(run):
-            while lengths[active - 1] <= t:
-                active -= 1
-            if views is None or len(views.w) != active:
-                views = _Views(net, lay, w, x_buf, pred, active, teacher_forcing)
-            views.w[:, : fixed.shape[-1]] = fixed[t, :active]
-            _cascade(net, lay, views)
+        for t, views in enumerate(_run(net, lay, fixed, lengths, teacher_forcing)):
+            active = len(views.w)
             e = (target[t, :active] - views.pred) / ts  # (A, G)
             _update(net, lay, e, views.x, views.gamma, rates)
-            net.advance(views.gamma, active)
             total += np.abs(e).sum(0) if ragged else np.abs(e).mean(0)
     _write_back(array, optimizer, net)
     count = sum(lengths) if ragged else steps
     return torch.from_numpy(total / max(count, 1)).to(windows.forces.device)
+
+
+@torch.no_grad()
+def numpy_predict(array: PredictorArray, windows: Windows, *, lengths: Sequence[int] | None = None) -> Tensor:
+    """``array(pose_hist, force_hist, forces)[0]`` over windows ``(B, T, …)`` from a fresh state, in
+    NumPy (the cascade of :func:`numpy_epoch` without updates), equal to it to rounding; returns
+    ``(B, T, H_p, n_out)`` in physical units. With ``lengths`` (non-increasing, one per stream), the
+    steps past a stream's length are not run: they hold the pose mean."""
+    if not numpy_supported(array):
+        raise ConfigError(f"the NumPy forward pass runs DRNN/HCDRNN members without biases, got {type(array.member).__name__}")
+    batch, steps = windows.forces.shape[:2]
+    lengths = _lengths(windows, lengths)
+    lay = _Layout(array)
+    net = _Net(array, lay, batch)
+    out = np.zeros((steps, batch, lay.hp * lay.n_out), net.w_in.dtype)
+    if lengths and lengths[0]:
+        fixed, _ = _prepared(array, windows, lay, lengths[0], False, net.w_in.dtype)
+        for t, views in enumerate(_run(net, lay, fixed, lengths, False)):
+            out[t, : len(views.w)] = views.pred
+    norm = torch.from_numpy(out).transpose(0, 1).reshape(batch, steps, lay.hp, lay.n_out).to(windows.forces.device)
+    return array.pose_mean + array.pose_scale * norm

@@ -85,6 +85,10 @@ class TrainConfig(ModelConfig):
     # 10x the eager updates/s at streams = 1 and 3x at 32 on the control array, no compile
     # (bench/bench_train.py); compile = true takes precedence (its compiled dead-zone step)
     numpy_dead_zone: bool = True
+    # DRNN/HCDRNN members: run every evaluation (of all splits, per epoch and before epoch 1) as
+    # explicit NumPy (hcdrnn.optim.array_numpy.numpy_predict), predictions and MSE tables equal to the
+    # torch cascade's to float32 rounding; compile = true takes precedence
+    numpy_eval: bool = True
 
     def validate(self) -> None:
         if self.epochs < 0:

@@ -6,7 +6,10 @@
   so the MSE tables are those of one :func:`~hcdrnn.train.loop.evaluate` call per split: bit for bit
   for ``streams > 1`` (a row of a batched cascade does not depend on the other rows), to float32
   rounding for ``streams = 1`` (where ``evaluate`` runs each trajectory as a batch of one). It also
-  returns the predictions of any trajectory asked for (the per-epoch figure reuses them).
+  returns the predictions of any trajectory asked for (the per-epoch figure reuses them). With
+  ``numpy=True`` (DRNN/HCDRNN members without biases, not ``compiled``) the pass is
+  :func:`~hcdrnn.optim.array_numpy.numpy_predict`, each trajectory run for its own length only: the
+  same predictions and tables to float32 rounding (tests/test_numpy_train.py).
 * ``compiled=True`` runs each time step of the cascade as one ``torch.compile``-d function
   (:func:`compiled_predict_step`), for evaluation and for the autograd members' training (the
   backward pass runs through the compiled graphs); the dead-zone members' whole step (cascade,
@@ -24,6 +27,7 @@ from torch import Tensor
 
 from hcdrnn.models import PredictorArray, Windows
 from hcdrnn.optim.array import compiled
+from hcdrnn.optim.array_numpy import numpy_predict, numpy_supported
 from hcdrnn.train.windows import stack_streams
 
 __all__ = ["compiled_predict_step", "evaluate_splits", "run_steps"]
@@ -60,7 +64,7 @@ def run_steps(array: PredictorArray, windows: Windows, *, teacher: Tensor | None
 @torch.no_grad()
 def evaluate_splits(
     array: PredictorArray, splits: Sequence[Sequence[Windows]], streams: int = 1, *,
-    keep: Sequence[tuple[int, int]] = (), compiled: bool = False,
+    keep: Sequence[tuple[int, int]] = (), compiled: bool = False, numpy: bool = False,
 ) -> tuple[list[Tensor | None], list[Tensor]]:
     """The MSE tables of :func:`~hcdrnn.train.loop.evaluate` for each of ``splits`` (lists of
     per-trajectory windows ``(1, W, …)``), from one batched pass over all their trajectories.
@@ -69,6 +73,9 @@ def evaluate_splits(
     ----------
     keep
         ``(split, trajectory)`` pairs whose predictions to return.
+    numpy
+        Run the pass as :func:`~hcdrnn.optim.array_numpy.numpy_predict` where the member allows it
+        (:func:`~hcdrnn.optim.array_numpy.numpy_supported`) and ``compiled`` is off; torch otherwise.
 
     Returns
     -------
@@ -79,11 +86,14 @@ def evaluate_splits(
     flat = [w for split in splits for w in split]
     if not flat:
         return [None] * len(splits), []
-    batch, _ = stack_streams(flat)
+    batch, valid = stack_streams(flat)
     # stack_streams orders longest first (stable): row of each flat index
     order = sorted(range(len(flat)), key=lambda i: -flat[i].forces.shape[1])
     row = {i: r for r, i in enumerate(order)}
-    pred = run_steps(array, batch, compiled=compiled)  # (N, T, H_p, n_out)
+    if numpy and not compiled and numpy_supported(array):
+        pred = numpy_predict(array, batch, lengths=valid)  # (N, T, H_p, n_out), padding: the pose mean
+    else:
+        pred = run_steps(array, batch, compiled=compiled)  # (N, T, H_p, n_out)
     se_all = ((pred - batch.target) / array.pose_scale) ** 2
     tables: list[Tensor | None] = []
     offset = 0

@@ -441,7 +441,8 @@ def _save_initial_candidate(run: _Run) -> None:
     untouched): training must beat it on validation to replace it. A non-finite MSE skips it (the
     divergence guard then speaks at epoch 1, naming the cause)."""
     cfg = run.cfg
-    tables, _ = evaluate_splits(run.trainer.array, run.windows, cfg.streams, compiled=cfg.compile)
+    tables, _ = evaluate_splits(run.trainer.array, run.windows, cfg.streams, compiled=cfg.compile,
+                                numpy=cfg.numpy_eval)
     if all(t is None or bool(torch.isfinite(t).all()) for t in tables):
         run.best, run.best_test = _selection_score(*tables[:2]), None if tables[2] is None else float(tables[2].mean())
         metrics = {"history": [], "best_val_mse": run.best, "best_epoch": 0, "best_test_mse": run.best_test,
@@ -480,7 +481,7 @@ def _train_and_evaluate(run: _Run, epoch: int, keep_example: bool) -> _Epoch:
     # one batched pass over every split; the figure's test trajectory comes back with it
     keep = [(2, 0)] if keep_example and test_w else []
     (train_mse, val_mse, test_mse), kept = evaluate_splits(
-        trainer.array, (train_w, val_w, test_w), cfg.streams, keep=keep, compiled=cfg.compile)
+        trainer.array, (train_w, val_w, test_w), cfg.streams, keep=keep, compiled=cfg.compile, numpy=cfg.numpy_eval)
     check_divergence(trainer, epoch + 1, {"the train MSE": train_mse, "the validation MSE": val_mse,
                                           "the test MSE": test_mse}, cfg.max_abs_weight, good)
     score = _selection_score(train_mse, val_mse)
