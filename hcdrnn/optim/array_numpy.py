@@ -1,4 +1,4 @@
-"""Dead-zone training of a DRNN/HCDRNN :class:`~hcdrnn.models.PredictorArray` as explicit NumPy.
+"""Dead-zone training and prediction of a DRNN/HCDRNN :class:`~hcdrnn.models.PredictorArray` as explicit NumPy.
 
 The same rules as the eager :func:`~hcdrnn.optim.dead_zone_array_epoch` (cascade, errors e_p,
 :func:`~hcdrnn.optim.dead_zone_update` of all ``G`` networks per time step), with everything that
@@ -20,6 +20,10 @@ does not change within an epoch prepared once, so one time step is a few NumPy c
 Weights and dead zones live in NumPy copies during the epoch and are written back into the member's
 parameters and the optimizer state at its end. The results equal the eager path's to rounding (the
 sums run in another order): float64 ~1e-13 relative after dozens of steps (tests/test_numpy_train.py).
+
+:func:`numpy_predict` runs the same cascade loop (:func:`_run`) without errors and updates: the
+predictions of ``array(...)`` from a fresh state, for the evaluation of every split
+(:func:`hcdrnn.train.fast.evaluate_splits`).
 """
 
 from __future__ import annotations
