@@ -126,8 +126,9 @@ def _kill_at(module, name, nth, when="before", match=""):
 KILL_POINTS = {
     # the 3rd dead-zone update of the (default) NumPy epoch: weights changed only in its working copies
     "mid-training": KILL_AT + '_kill_at("hcdrnn.optim.array_numpy", "_update", 3)',
-    # inside the epoch's one batched evaluation of every split (evaluate_splits -> run_steps)
-    "mid-evaluation": KILL_AT + '_kill_at("hcdrnn.train.fast", "run_steps", 1)',
+    # inside the epoch's one batched evaluation of every split (evaluate_splits -> the default
+    # NumPy forward pass)
+    "mid-evaluation": KILL_AT + '_kill_at("hcdrnn.train.fast", "numpy_predict", 1)',
     "events-not-flushed": KILL_AT + '_kill_at("hcdrnn.train.loop", "_log_epoch", 1, "after")',
     "before-last-pt": KILL_AT + '_kill_at("hcdrnn.train.loop", "save_checkpoint", 1, match="last.pt")',
     "after-last-pt": KILL_AT + '_kill_at("hcdrnn.train.loop", "save_checkpoint", 1, "after", match="last.pt")',
