@@ -8,8 +8,8 @@ compile = true``), in one run.
    ``--compiled``) compiled, the ratios, and the compile time (wall and thread) of the compiled
    step's first call.
 2. With ``--data``: **epochs** of the config (``--epochs``, default 2) by
-   :func:`~hcdrnn.train.run_training` with TensorBoard (so the per-epoch figure is drawn), eager,
-   NumPy, then (with ``--compiled``) compiled, each split into training (``train_epoch``), evaluation of every split, logging
+   :func:`~hcdrnn.train.run_training` with TensorBoard (so the per-epoch figure is drawn), eager (all
+   torch), NumPy (``numpy_dead_zone`` and ``numpy_eval``), then (with ``--compiled``) compiled, each split into training (``train_epoch``), evaluation of every split, logging
    (the figure included), and ``fit_skip`` (once per run), wall and thread CPU seconds. The
    compiled run's first epoch holds its compile.
 
@@ -117,7 +117,7 @@ def epoch_split(config: dict, data: str, epochs: int, mode: str) -> None:
     from hcdrnn.train import loop
 
     train_cfg = {**config["train"], "epochs": epochs, "compile": mode == "compiled",
-                 "numpy_dead_zone": mode == "numpy"}
+                 "numpy_dead_zone": mode == "numpy", "numpy_eval": mode == "numpy"}  # eager: all torch
     cfg = {**config, "train": train_cfg}
     dataset = load_dataset(data)
     evaluator = "evaluate_splits" if hasattr(loop, "evaluate_splits") else "evaluate"
