@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -98,19 +97,13 @@ def run_evaluation(opts: EvalOptions) -> Path:
     zoo, missing = prediction.load_zoo(opts.checkpoints)
     sections: list[str] = []
     predictions = [s for s in stages if s in PREDICTION_STAGES]
+    bar = tqdm(predictions, desc="prediction", unit="stage", disable=not opts.progress or not predictions)
+    for stage in bar:
+        bar.set_postfix_str(stage)
+        sections.append(_prediction_stage(stage, zoo, dataset, opts.out))
     experiments = [s for s in stages if s in CLOSED_LOOP]
-    with ThreadPoolExecutor(max_workers=1) as waiter:
-        # the closed loops run in worker processes: start them first, so that the prediction stages
-        # (this process) use the cores the workers leave idle; in-process runs stay one after the other
-        overlap = experiments and (opts.backend == "ray" or (opts.max_concurrent or os.cpu_count() or 1) > 1)
-        closed = waiter.submit(_closed_loop_runs, opts, experiments, dataset) if overlap else None
-        bar = tqdm(predictions, desc="prediction", unit="stage", disable=not opts.progress or not predictions)
-        for stage in bar:
-            bar.set_postfix_str(stage)
-            sections.append(_prediction_stage(stage, zoo, dataset, opts.out))
-        outcome = closed.result() if closed is not None else None
     if experiments:
-        runs, failures = outcome if outcome is not None else _closed_loop_runs(opts, experiments, dataset)
+        runs, failures = _closed_loop_runs(opts, experiments, dataset)
         sections.append(_tracking_outputs(runs, opts.out))
         if failures:
             sections.append("## Runs that failed\n\n" + "\n".join(f"- {f}" for f in failures) + "\n")
