@@ -358,12 +358,47 @@ def test_contract_rounds_as_the_batched_matmul(batch):
     assert same(_contract(a, x[None], 1).T, (am @ x.T[..., None])[..., 0])
 
 
+def _angular_motion_reference(euler: torch.Tensor, euler_dot: torch.Tensor, euler_ddot: torch.Tensor | None = None):
+    """The per-pose formulas the stacked maps replaced: angular velocity ``ω = E η̇`` and acceleration ``α = E η̈ + Ė η̇`` (base frame).
+
+    With ``euler_ddot=None`` returns ``(ω, Ė η̇)``: the velocity-product part of ``α``.
+    """
+    _, pitch, yaw = euler.unbind(-1)
+    dr, dp, dy = euler_dot.unbind(-1)
+    cp, sp, cy, sy = torch.cos(pitch), torch.sin(pitch), torch.cos(yaw), torch.sin(yaw)
+    omega = torch.stack((cy * cp * dr - sy * dp, sy * cp * dr + cy * dp, -sp * dr + dy), dim=-1)
+    # Ė η̇: derivative of E's first two columns, contracted with η̇.
+    edot = torch.stack(
+        (
+            (-sy * dy * cp - cy * sp * dp) * dr - cy * dy * dp,
+            (cy * dy * cp - sy * sp * dp) * dr - sy * dy * dp,
+            -cp * dp * dr,
+        ),
+        dim=-1,
+    )
+    if euler_ddot is None:
+        return omega, edot
+    ar, ap, ay = euler_ddot.unbind(-1)
+    alpha = torch.stack((cy * cp * ar - sy * ap, sy * cp * ar + cy * ap, -sp * ar + ay), dim=-1) + edot
+    return omega, alpha
+
+
+def _euler_accel_reference(euler: torch.Tensor, alpha_minus_edot: torch.Tensor) -> torch.Tensor:
+    """Solve ``E(η) η̈ = r`` for ``η̈`` in closed form (valid away from pitch = ±90°)."""
+    _, pitch, yaw = euler.unbind(-1)
+    cp, sp, cy, sy = torch.cos(pitch), torch.sin(pitch), torch.cos(yaw), torch.sin(yaw)
+    r0, r1, r2 = alpha_minus_edot.unbind(-1)
+    roll_dd = (cy * r0 + sy * r1) / cp
+    pitch_dd = -sy * r0 + cy * r1
+    yaw_dd = r2 + sp * roll_dd
+    return torch.stack((roll_dd, pitch_dd, yaw_dd), dim=-1)
+
+
 @pytest.mark.parametrize("batch", [1, 7, 43, 256])
 def test_stacked_euler_maps_equal_the_per_pose_formulas_to_the_bit(plant, batch):
     """The batch-last ``ω``, ``α`` and ``η̈`` maps, which reuse the geometry's cosines and ``R``,
-    round as :func:`angular_motion` and :func:`euler_accel_from_angular` do."""
-    from hcdrnn.plant.kinematics import (_angular_rows, _euler_accel_rows, _geometry, _rows, angular_motion,
-                                         euler_accel_from_angular)
+    round as the per-pose formulas do."""
+    from hcdrnn.plant.kinematics import _angular_rows, _euler_accel_rows, _geometry, _rows
 
     g = torch.Generator().manual_seed(batch)
     q = torch.tensor(HOME_POSE, dtype=DT) + 0.3 * torch.randn(batch, 6, generator=g, dtype=DT)
@@ -372,6 +407,6 @@ def test_stacked_euler_maps_equal_the_per_pose_formulas_to_the_bit(plant, batch)
     geo = _geometry(_rows(q), plant.tensors())
     for acc in (None, qdd):
         omega, alpha = _angular_rows(geo, _rows(qd), None if acc is None else _rows(acc))
-        omega_ref, alpha_ref = angular_motion(q[:, 3:], qd[:, 3:], None if acc is None else acc[:, 3:])
+        omega_ref, alpha_ref = _angular_motion_reference(q[:, 3:], qd[:, 3:], None if acc is None else acc[:, 3:])
         assert same(omega.T, omega_ref) and same(alpha.T, alpha_ref)
-    assert same(_euler_accel_rows(geo, _rows(r)[3:]).T, euler_accel_from_angular(q[:, 3:], r[:, 3:]))
+    assert same(_euler_accel_rows(geo, _rows(r)[3:]).T, _euler_accel_reference(q[:, 3:], r[:, 3:]))

@@ -48,42 +48,6 @@ def euler_rate_matrix(euler: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.stack(r, dim=-1) for r in rows], dim=-2)
 
 
-def angular_motion(euler: torch.Tensor, euler_dot: torch.Tensor, euler_ddot: torch.Tensor | None = None):
-    """Angular velocity ``ω = E η̇`` and acceleration ``α = E η̈ + Ė η̇`` (base frame).
-
-    With ``euler_ddot=None`` returns ``(ω, Ė η̇)``: the velocity-product part of ``α``.
-    """
-    _, pitch, yaw = euler.unbind(-1)
-    dr, dp, dy = euler_dot.unbind(-1)
-    cp, sp, cy, sy = torch.cos(pitch), torch.sin(pitch), torch.cos(yaw), torch.sin(yaw)
-    omega = torch.stack((cy * cp * dr - sy * dp, sy * cp * dr + cy * dp, -sp * dr + dy), dim=-1)
-    # Ė η̇: derivative of E's first two columns, contracted with η̇.
-    edot = torch.stack(
-        (
-            (-sy * dy * cp - cy * sp * dp) * dr - cy * dy * dp,
-            (cy * dy * cp - sy * sp * dp) * dr - sy * dy * dp,
-            -cp * dp * dr,
-        ),
-        dim=-1,
-    )
-    if euler_ddot is None:
-        return omega, edot
-    ar, ap, ay = euler_ddot.unbind(-1)
-    alpha = torch.stack((cy * cp * ar - sy * ap, sy * cp * ar + cy * ap, -sp * ar + ay), dim=-1) + edot
-    return omega, alpha
-
-
-def euler_accel_from_angular(euler: torch.Tensor, alpha_minus_edot: torch.Tensor) -> torch.Tensor:
-    """Solve ``E(η) η̈ = r`` for ``η̈`` in closed form (valid away from pitch = ±90°)."""
-    _, pitch, yaw = euler.unbind(-1)
-    cp, sp, cy, sy = torch.cos(pitch), torch.sin(pitch), torch.cos(yaw), torch.sin(yaw)
-    r0, r1, r2 = alpha_minus_edot.unbind(-1)
-    roll_dd = (cy * r0 + sy * r1) / cp
-    pitch_dd = -sy * r0 + cy * r1
-    yaw_dd = r2 + sp * roll_dd
-    return torch.stack((roll_dd, pitch_dd, yaw_dd), dim=-1)
-
-
 # ---------------------------------------------------------------- stacked form (the hot path)
 # On the CPU, PyTorch is slow at reductions over a trailing dimension of size 3 and at broadcasting
 # along the innermost dimension. The dynamics therefore work "batch-last" on vector fields stacked
@@ -189,7 +153,7 @@ def _euler_map(geo: _Geometry, rates: torch.Tensor, yaw_pair: tuple) -> torch.Te
 
     ``E``'s first column (cos y cos p, sin y cos p, −sin p) is ``R``'s, shared with the geometry.
     """
-    (w, u), d = yaw_pair, rates
+    (_, u), d = yaw_pair, rates
     first = geo.R[:, 0, 0]
     return torch.cat((first[:2] * d[0] + u * d[1], first[2:] * d[0] + d[2:]))
 
@@ -201,7 +165,8 @@ def _yaw_pair(geo: _Geometry) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _angular_rows(geo: _Geometry, qd: torch.Tensor, qdd: torch.Tensor | None = None):
-    """:func:`angular_motion` on batch-last poses (6, B): ``(ω, α)`` (3, B) each, ``α = Ė η̇`` without ``qdd``."""
+    """Angular velocity ``ω = E η̇`` and acceleration ``α = E η̈ + Ė η̇`` (base frame) of batch-last poses
+    (6, B), (3, B) each; without ``qdd``, ``α`` is ``Ė η̇``, the velocity-product part."""
     yaw_pair = _yaw_pair(geo)
     (w, u), cp, sp = yaw_pair, geo.cos[1], geo.sin[1]
     dr, dp, dy = qd[3:4], qd[4:5], qd[5:6]
@@ -211,7 +176,7 @@ def _angular_rows(geo: _Geometry, qd: torch.Tensor, qdd: torch.Tensor | None = N
 
 
 def _euler_accel_rows(geo: _Geometry, r: torch.Tensor) -> torch.Tensor:
-    """:func:`euler_accel_from_angular` on batch-last rows: ``η̈`` (3, B) from ``r = α − Ė η̇`` (3, B)."""
+    """``η̈`` (3, B) solving ``E(η) η̈ = r`` in closed form (valid away from pitch = ±90°), ``r = α − Ė η̇`` (3, B)."""
     w, u = _yaw_pair(geo)
     both = torch.stack((w, u)) * r[None, :2]  # (2, 2, B)
     roll_pitch = both[:, 0] + both[:, 1]
