@@ -9,7 +9,8 @@ compile = true``), in one run.
    step's first call.
 2. With ``--data``: **epochs** of the config (``--epochs``, default 2) by
    :func:`~hcdrnn.train.run_training` with TensorBoard (so the per-epoch figure is drawn), eager (all
-   torch), NumPy (``numpy_dead_zone`` and ``numpy_eval``), then (with ``--compiled``) compiled, each split into training (``train_epoch``), evaluation of every split, logging
+   torch), NumPy (``numpy_dead_zone`` and ``numpy_eval``), then (with ``--compiled``) compiled, each
+   split into training (``train_epoch``), evaluation of every split, logging
    (the figure included), and ``fit_skip`` (once per run), wall and thread CPU seconds. The
    compiled run's first epoch holds its compile.
 
@@ -22,6 +23,7 @@ functions by name in :mod:`hcdrnn.train.loop`, so the epoch split times an older
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import statistics
 import tempfile
@@ -116,8 +118,11 @@ def epoch_split(config: dict, data: str, epochs: int, mode: str) -> None:
     from hcdrnn.data import load_dataset
     from hcdrnn.train import loop
 
-    train_cfg = {**config["train"], "epochs": epochs, "compile": mode == "compiled",
-                 "numpy_dead_zone": mode == "numpy", "numpy_eval": mode == "numpy"}  # eager: all torch
+    from hcdrnn.train.config import TrainConfig
+
+    switches = {"compile": mode == "compiled", "numpy_dead_zone": mode == "numpy", "numpy_eval": mode == "numpy"}
+    known = {f.name for f in dataclasses.fields(TrainConfig)}  # an older checkout lacks some: its eager is torch
+    train_cfg = {**config["train"], "epochs": epochs, **{k: v for k, v in switches.items() if k in known}}
     cfg = {**config, "train": train_cfg}
     dataset = load_dataset(data)
     evaluator = "evaluate_splits" if hasattr(loop, "evaluate_splits") else "evaluate"
