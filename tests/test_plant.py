@@ -410,3 +410,59 @@ def test_stacked_euler_maps_equal_the_per_pose_formulas_to_the_bit(plant, batch)
         omega_ref, alpha_ref = _angular_motion_reference(q[:, 3:], qd[:, 3:], None if acc is None else acc[:, 3:])
         assert same(omega.T, omega_ref) and same(alpha.T, alpha_ref)
     assert same(_euler_accel_rows(geo, _rows(r)[3:]).T, _euler_accel_reference(q[:, 3:], r[:, 3:]))
+
+
+def _torch_only(monkeypatch):
+    """Route every dynamics call to the torch path (no batch qualifies for NumPy)."""
+    import hcdrnn.plant.ops as ops
+
+    monkeypatch.setattr(ops, "NUMPY_MAX_BATCH", -1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("batch", [1, 4, 7, 43, 256])
+def test_numpy_path_equals_the_torch_path_to_the_bit(plant, monkeypatch, batch, dtype):
+    """Forward and inverse dynamics on NumPy views (calls without autograd) give torch's bits, for
+    one plant and for a PlantBatch, in float64 and float32."""
+    from hcdrnn.plant.kinematics import _rows
+    from hcdrnn.plant.ops import numpy_ready
+    from hcdrnn.plant.params import PlantBatch
+
+    q, qd, qdd = (x.to(dtype) for x in random_states(batch, seed=batch))
+    forces = (100 * qdd).to(dtype)
+    rows = PlantBatch(plant, 21.0 + torch.rand(batch, dtype=DT), None)
+    same = lambda a, b: a.dtype == b.dtype and torch.equal(a, b)  # noqa: E731
+    assert numpy_ready(_rows(q), _rows(qd), _rows(forces))
+    calls = [lambda p=p: forward_dynamics(q, qd, forces, p) for p in (plant, rows)]
+    calls += [lambda p=p, c=c: inverse_dynamics(q, qd, qdd, p, check=c) for p in (plant, rows) for c in (True, False)]
+    fast = [call() for call in calls]
+    _torch_only(monkeypatch)
+    assert not numpy_ready(_rows(q))
+    for out, call in zip(fast, calls):
+        assert same(out, call())
+
+
+def test_numpy_path_is_skipped_where_a_gradient_is_needed(plant):
+    """Calls that autograd, forward-mode AD or ``torch.func`` must see run on torch and differentiate."""
+    import torch.autograd.forward_ad as fwAD
+
+    from hcdrnn.plant.kinematics import _rows
+    from hcdrnn.plant.ops import numpy_ready
+
+    q, qd, f = random_states(3, seed=5)
+    q.requires_grad_(True)
+    assert not numpy_ready(_rows(q))
+    with torch.no_grad():
+        assert numpy_ready(_rows(q))
+    (grad,) = torch.autograd.grad(forward_dynamics(q, qd, f, plant).sum(), q)
+    assert torch.isfinite(grad).all() and grad.abs().sum() > 0
+    q = q.detach()
+    tangent = torch.randn_like(q)
+    _, jvp = torch.func.jvp(lambda x: forward_dynamics(x, qd, f, plant), (q,), (tangent,))
+    with fwAD.dual_level():
+        dual = fwAD.make_dual(q, tangent)
+        assert not numpy_ready(dual)
+        dual_out = fwAD.unpack_dual(forward_dynamics(dual, qd, f, plant)).tangent
+    h = 1e-6
+    fd = (forward_dynamics(q + h * tangent, qd, f, plant) - forward_dynamics(q - h * tangent, qd, f, plant)) / (2 * h)
+    assert torch.allclose(jvp, fd, rtol=1e-5, atol=1e-6) and torch.allclose(dual_out, jvp, rtol=1e-12, atol=1e-12)

@@ -16,7 +16,9 @@ Implementation note: the hot path works batch-last on vector fields stacked comp
 (3, 1, B) for the platform and (3, 6, B) for the legs, rather than on (..., 6, 3) tensors: PyTorch
 on the CPU is slow at reductions over a trailing dimension of size 3 and at broadcasting along the
 innermost dimension (``bench/bench_plant.py`` measures the result). Each stacked expression rounds
-as the same formula on separate components does (``kinematics._cross`` and its neighbours).
+as the same formula on separate components does (``kinematics._cross`` and its neighbours). A call
+that needs no autograd, on a batch of at most ``ops.NUMPY_MAX_BATCH`` poses, runs the same code on
+NumPy views of its tensors, with the same bits (:mod:`hcdrnn.plant.ops`).
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from hcdrnn.plant.kinematics import (
     check_legs,
     euler_rate_matrix,
 )
+from hcdrnn.plant.ops import numpy_ready, ops_of
 from hcdrnn.plant.params import PlantBatch, PlantTensors, StewartParams
 
 
@@ -59,18 +62,18 @@ def _wrench(geo: _Geometry, pt: PlantTensors, v, omega, acc, alpha) -> torch.Ten
     ``v``, ``omega``, ``acc``, ``alpha``: the platform origin's velocity, angular velocity,
     acceleration and angular acceleration (3, 1, B).
     """
-    g = pt.g_col
+    xp, g = ops_of(v), pt.g_col
     # Accelerations of the platform joints and the COM (geo.points) from the platform's motion.
     # Cross products that share a factor are taken together, stacked along dim 1.
-    motion = torch.cat((omega, alpha), 1)  # (3, 2, B)
-    omega_x_points, alpha_x_points = _cross(motion[:, :, None], geo.points[:, None]).unbind(1)
+    motion = xp.cat((omega, alpha), 1)  # (3, 2, B)
+    omega_x_points, alpha_x_points = xp.unbind(_cross(motion[:, :, None], geo.points[:, None]), 1)
     a_points = acc + 0.0 + alpha_x_points + _cross(omega, omega_x_points)
     # Platform: force at the COM; moment about the COM from body-frame inertia, moved to the origin.
     r, inertia = geo.r, pt.inertia_cols
     force = pt.m * (a_points[:, 6:] - g)
     body = _matvec_t(geo.R, motion)  # (3, 2, B): ω and α in the platform frame
     i_body = _matvec(inertia, body)
-    gyro_lever = _cross(torch.cat((body[:, :1], r), 1), torch.cat((i_body[:, :1], force), 1))
+    gyro_lever = _cross(xp.cat((body[:, :1], r), 1), xp.cat((i_body[:, :1], force), 1))
     n_body = i_body[:, 1:] + 0.0 + gyro_lever[:, :1]
     moment = _matvec(geo.R, n_body) + 0.0 + gyro_lever[:, 1:]
 
@@ -79,13 +82,13 @@ def _wrench(geo: _Geometry, pt: PlantTensors, v, omega, acc, alpha) -> torch.Ten
     v_joint = v + 0.0 + omega_x_points[:, :6]
     a_joint = a_points[:, :6]
     rate = _dot(s, v_joint)
-    s_x_v, s_x_a = _cross(s[:, None], torch.stack((v_joint, a_joint), 1)).unbind(1)
+    s_x_v, s_x_a = xp.unbind(_cross(s[:, None], xp.stack((v_joint, a_joint), 1)), 1)
     w_leg = s_x_v * inv_l
     alpha_leg = (s_x_a - 2.0 * rate * w_leg) * inv_l
     w2 = _dot(w_leg, w_leg)
     # The leg's moment is I_t α_leg: α_leg and ω_leg are perpendicular to the leg, so the axial
     # inertia and ω × Iω drop out.
-    a_x_s, spin = _cross(torch.stack((alpha_leg, alpha_leg * (pt.it * inv_l)), 1), s[:, None]).unbind(1)
+    a_x_s, spin = xp.unbind(_cross(xp.stack((alpha_leg, alpha_leg * (pt.it * inv_l)), 1), s[:, None]), 1)
     tangential = a_x_s - w2 * s  # accel. at unit distance
     f1 = pt.m1 * (pt.e1 * tangential - g)
     f2 = pt.m2 * (a_joint - pt.e2 * tangential - g)
@@ -94,8 +97,8 @@ def _wrench(geo: _Geometry, pt: PlantTensors, v, omega, acc, alpha) -> torch.Ten
     radial = k1 * f1 - k2 * f2
     along = _dot(s, radial)
     f_joint = f2 + radial - along * s + spin  # (3, 6, B)
-    legs = torch.cat((f_joint, _cross(rb, f_joint))).sum(1, keepdim=True)  # (6, 1, B)
-    return (torch.cat((force, moment)) + legs)[:, 0]
+    legs = xp.sum(xp.cat((f_joint, _cross(rb, f_joint))), 1, keepdim=True)  # (6, 1, B)
+    return (xp.cat((force, moment)) + legs)[:, 0]
 
 
 def _platform_motion(geo: _Geometry, qd, qdd=None):
@@ -105,7 +108,7 @@ def _platform_motion(geo: _Geometry, qd, qdd=None):
     velocity-product part: zero linear acceleration and ``α = Ė η̇``.
     """
     omega, alpha = _angular_rows(geo, qd, qdd)
-    acc = torch.zeros_like(qd[:3, None]) if qdd is None else qdd[:3, None]
+    acc = ops_of(qd).zeros_like(qd[:3, None]) if qdd is None else qdd[:3, None]
     return qd[:3, None], omega[:, None], acc, alpha[:, None]
 
 
@@ -127,19 +130,30 @@ def inverse_dynamics(
         loops over poses already checked.
     """
     shape = broadcast_shapes(q.shape, qd.shape, qdd.shape)[:-1]
-    q, qd, qdd = (_rows(x.expand(*shape, 6)) for x in (q, qd, qdd))
-    pt = params.tensors(q.dtype, q.device)
-    _check_rows(pt, q.shape[1])
+    rows = [_rows(x.expand(*shape, 6)) for x in (q, qd, qdd)]
+    if check:
+        for x, name in zip(rows, ("pose", "pose rate", "pose acceleration")):
+            check_finite(_unrows(x, shape), name)
+    q, qd, qdd, pt = _backend_inputs(params, *rows)
     geo = _geometry(q, pt)
     jx = _twist_jacobian(geo)  # (B, 6, 6)
     if check:
-        for x, name in ((q, "pose"), (qd, "pose rate"), (qdd, "pose acceleration")):
-            check_finite(_unrows(x, shape), name)
-        check_legs(_unrows(geo.length, shape), params)
-        check_conditioning(jx.reshape(*shape, 6, 6))
+        check_legs(_unrows(torch.as_tensor(geo.length), shape), params)
+        check_conditioning(torch.as_tensor(jx).reshape(*shape, 6, 6))
     w = _wrench(geo, pt, *_platform_motion(geo, qd, qdd))
-    forces = torch.linalg.solve(jx.transpose(-1, -2), w.T)  # J_xᵀ F = W
-    return forces.reshape(*shape, 6)
+    forces = ops_of(w).solve(jx.swapaxes(-1, -2), w.T)  # J_xᵀ F = W
+    return torch.as_tensor(forces).reshape(*shape, 6)
+
+
+def _backend_inputs(params: StewartParams | PlantBatch, *rows: torch.Tensor) -> tuple:
+    """``rows`` (batch-last (d, B) tensors) and the plant's parameters, as NumPy views where
+    :func:`~hcdrnn.plant.ops.numpy_ready` (the same bits, fewer microseconds), else as they are."""
+    dtype = rows[0].dtype
+    pt = params.tensors(dtype, rows[0].device)
+    _check_rows(pt, rows[0].shape[1])
+    if numpy_ready(*rows):
+        return (*(r.detach().numpy() for r in rows), params.arrays(dtype))
+    return (*rows, pt)
 
 
 def _contract(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
@@ -148,7 +162,7 @@ def _contract(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
     ``torch.sum`` over a dimension may add in another order when the batch is small, so the terms
     are added one at a time: the same bits as ``@`` on the (B, n, n) form.
     """
-    terms = (a * b).unbind(dim)
+    terms = ops_of(a).unbind(a * b, dim)
     acc = terms[0] + 0.0
     for t in terms[1:]:
         acc = acc + t
@@ -157,7 +171,7 @@ def _contract(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
 
 def _jacobian_cols(geo: _Geometry) -> torch.Tensor:
     """``J_x`` stacked (6, 6, B), indexed [component, leg]: the transpose of :func:`_twist_jacobian`'s rows."""
-    return torch.cat((geo.s, _cross(geo.rb, geo.s)))
+    return ops_of(geo.s).cat((geo.s, _cross(geo.rb, geo.s)))
 
 
 # Entries of [v]× in row-major order, as rows of (0, v_0, v_1, v_2, −v_0, −v_1, −v_2).
@@ -172,26 +186,26 @@ def _task_mass_matrix(geo: _Geometry, pt: PlantTensors, jcols: torch.Tensor) -> 
     (``jcols``, from :func:`_jacobian_cols`). The platform's spatial inertia has the same ``GᵀG``
     form with mass ``m`` at ``r = R c``, plus its rotational inertia ``R I Rᵀ``.
     """
-    inv_l = geo.inv_length
+    xp, inv_l = ops_of(jcols), geo.inv_length
     k1, k2 = pt.e1 * inv_l, pt.e2 * inv_l
     beta = pt.m1 * k1**2 + pt.m2 * (k2**2 - 2.0 * k2) + pt.it * inv_l**2  # (6, B)
     alpha = pt.m2 + beta
     rb, r = geo.rb, geo.r
     # Σ weight · GᵀG over the legs (weight α_i at R b_i) and the platform (weight m at r).
-    s0 = alpha.sum(0, keepdim=True) + pt.m  # (1, B)
+    s0 = xp.sum(alpha, 0, keepdim=True) + pt.m  # (1, B)
     arb = alpha * rb  # (3, 6, B)
-    s1 = (arb.sum(1, keepdim=True) + pt.m * r)[:, 0]  # (3, B)
-    rr = (arb[:, None] * rb[None]).sum(2) + pt.m * r[:, None, 0] * r[None, :, 0]  # (3, 3, B)
+    s1 = (xp.sum(arb, 1, keepdim=True) + pt.m * r)[:, 0]  # (3, B)
+    rr = xp.sum(arb[:, None] * rb[None], 2) + pt.m * r[:, None, 0] * r[None, :, 0]  # (3, 3, B)
     trace = rr[0, 0] + rr[1, 1] + rr[2, 2]
-    eye = torch.eye(3, dtype=torch.bool, device=s0.device)[:, :, None]
-    signed = torch.cat((torch.zeros_like(s0), s1, -s1))
-    skew = torch.cat([signed[k : k + 1] for k in _SKEW_ROWS]).reshape(3, 3, -1)  # [s1]×, +0.0 diagonal
+    eye = xp.eye3(s0)
+    signed = xp.cat((xp.zeros_like(s0), s1, -s1))
+    skew = xp.cat([signed[k : k + 1] for k in _SKEW_ROWS]).reshape(3, 3, -1)  # [s1]×, +0.0 diagonal
     rot = _rotation(geo)
-    r_i = (rot @ pt.inertia).permute(1, 2, 0)  # (3, 3, B) [i, k]
+    r_i = xp.permute(xp.matmul(rot, pt.inertia), 1, 2, 0)  # (3, 3, B) [i, k]
     rir = _contract(r_i[:, None], geo.R[None, :, :, 0], 2)  # R I Rᵀ
-    br = torch.where(eye, trace, 0.0) - rr + rir
-    mx = torch.cat((torch.cat((torch.where(eye, s0, 0.0), -skew), 1), torch.cat((skew, br), 1)))
-    return (mx - _contract((jcols * beta)[:, None], jcols[None], 2)).permute(2, 0, 1)
+    br = xp.where(eye, trace, 0.0) - rr + rir
+    mx = xp.cat((xp.cat((xp.where(eye, s0, 0.0), -skew), 1), xp.cat((skew, br), 1)))
+    return xp.permute(mx - _contract((jcols * beta)[:, None], jcols[None], 2), 2, 0, 1)
 
 
 def task_mass_matrix(q: torch.Tensor, params: StewartParams) -> torch.Tensor:
@@ -214,17 +228,16 @@ def forward_dynamics(
     """
     total = forces if disturbance is None else forces + disturbance
     shape = broadcast_shapes(q.shape, qd.shape, total.shape)[:-1]
-    qr, qdr = _rows(q.expand(*shape, 6)), _rows(qd.expand(*shape, 6))
-    pt = params.tensors(q.dtype, q.device)
-    _check_rows(pt, qr.shape[1])
+    qr, qdr, load, pt = _backend_inputs(params, *(_rows(x.expand(*shape, 6)) for x in (q, qd, total)))
+    xp = ops_of(qr)
     geo = _geometry(qr, pt)
     jcols = _jacobian_cols(geo)
     # With p̈ = 0 and η̈ = 0 (so α = Ė η̇): M_x [p̈; α − Ė η̇] = J_xᵀ (F + d) − w0.
     w0 = _wrench(geo, pt, *_platform_motion(geo, qdr))  # (6, B)
-    rhs = _contract(jcols, _rows(total.expand(*shape, 6))[None], 1) - w0
-    acc = torch.linalg.solve(_task_mass_matrix(geo, pt, jcols), rhs.T)
-    out = torch.cat((acc[:, :3], _euler_accel_rows(geo, acc[:, 3:].T).T), dim=-1)
-    return out.reshape(*shape, 6)
+    rhs = _contract(jcols, load[None], 1) - w0
+    acc = xp.solve(_task_mass_matrix(geo, pt, jcols), rhs.T)
+    out = xp.cat((acc[:, :3], _euler_accel_rows(geo, acc[:, 3:].T).T), -1)
+    return torch.as_tensor(out).reshape(*shape, 6)
 
 
 def mass_matrix(q: torch.Tensor, params: StewartParams) -> torch.Tensor:

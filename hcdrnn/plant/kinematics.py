@@ -1,8 +1,9 @@
 """Kinematics of the Stewart platform: rotations, inverse kinematics, Jacobians, workspace checks.
 
 Pose ``q = [x, y, z, roll, pitch, yaw]`` is the platform frame's origin and orientation in the base
-frame, with ``R = Rz(yaw) · Ry(pitch) · Rx(roll)``. Every function is batched over leading
-dimensions, pure torch and differentiable.
+frame, with ``R = Rz(yaw) · Ry(pitch) · Rx(roll)``. Every public function is batched over leading
+dimensions, takes and returns torch tensors and is differentiable; the stacked helpers of the hot
+path also run on NumPy arrays (:mod:`hcdrnn.plant.ops`).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from typing import NamedTuple
 import torch
 
 from hcdrnn.errors import WorkspaceError
+from hcdrnn.plant.ops import ops_of
 from hcdrnn.plant.params import PlantTensors, StewartParams
 
 # Pitch is kept this far (rad) from ±90°, where the ZYX Euler-rate map is singular.
@@ -64,17 +66,18 @@ _ROLLED_CROSS_MAX_BATCH = 512
 
 def _cross(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``u × v`` of (3, ...) vector fields (broadcasting)."""
+    xp = ops_of(u)
     if max(u.shape[-1], v.shape[-1]) <= _ROLLED_CROSS_MAX_BATCH:
         # Component i is u_{i+1} v_{i+2} − u_{i+2} v_{i+1} (indices mod 3): the formula, rolled.
-        return u.roll(-1, 0) * v.roll(1, 0) - u.roll(1, 0) * v.roll(-1, 0)
-    u0, u1, u2 = u.unbind(0)
-    v0, v1, v2 = v.unbind(0)
-    return torch.stack((u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0))
+        return xp.roll(u, -1, 0) * xp.roll(v, 1, 0) - xp.roll(u, 1, 0) * xp.roll(v, -1, 0)
+    u0, u1, u2 = xp.unbind(u, 0)
+    v0, v1, v2 = xp.unbind(v, 0)
+    return xp.stack((u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0))
 
 
 def _sum3(p: torch.Tensor, dim: int = 0) -> torch.Tensor:
     """``(p_0 + p_1) + p_2`` along ``dim`` (size 3), dropping it."""
-    a, b, c = p.unbind(dim)
+    a, b, c = ops_of(p).unbind(p, dim)
     return a + b + c
 
 
@@ -127,23 +130,25 @@ class _Geometry(NamedTuple):
 
 def _rotation_entries(cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
     """``R`` (3, 3, 1, B) from the cosines and sines (3, B) of roll, pitch and yaw."""
-    (cr, cp, cy), (sr, sp, sy) = cos.unbind(0), sin.unbind(0)
+    xp = ops_of(cos)
+    (cr, cp, cy), (sr, sp, sy) = xp.unbind(cos, 0), xp.unbind(sin, 0)
     cy_sp, sy_sp = cy * sp, sy * sp
     rows = (
         (cy * cp, cy_sp * sr - sy * cr, cy_sp * cr + sy * sr),
         (sy * cp, sy_sp * sr + cy * cr, sy_sp * cr - cy * sr),
         (-sp, cp * sr, cp * cr),
     )
-    return torch.stack([e for row in rows for e in row]).reshape(3, 3, 1, -1)
+    return xp.stack([e for row in rows for e in row]).reshape(3, 3, 1, -1)
 
 
 def _geometry(q: torch.Tensor, pt: PlantTensors) -> _Geometry:
     """Leg geometry of poses ``q`` given batch-last, (6, B)."""
-    cos, sin = torch.cos(q[3:6]), torch.sin(q[3:6])
+    xp = ops_of(q)
+    cos, sin = xp.cos(q[3:6]), xp.sin(q[3:6])
     R = _rotation_entries(cos, sin)
     points = _matvec(R, pt.joints)  # (3, 7, B)
     leg = q[0:3, None] + points[:, :6] - pt.a_cols
-    length = torch.sqrt(_dot(leg, leg))
+    length = xp.sqrt(_dot(leg, leg))
     inv = 1.0 / length
     return _Geometry(R, points, leg * inv, length, inv, cos, sin)
 
@@ -155,13 +160,14 @@ def _euler_map(geo: _Geometry, rates: torch.Tensor, yaw_pair: tuple) -> torch.Te
     """
     (_, u), d = yaw_pair, rates
     first = geo.R[:, 0, 0]
-    return torch.cat((first[:2] * d[0] + u * d[1], first[2:] * d[0] + d[2:]))
+    return ops_of(d).cat((first[:2] * d[0] + u * d[1], first[2:] * d[0] + d[2:]))
 
 
 def _yaw_pair(geo: _Geometry) -> tuple[torch.Tensor, torch.Tensor]:
     """``(cos y, sin y)`` and ``(−sin y, cos y)``, each (2, B): rows of ``E`` and ``Ė``, stacked."""
     cy, sy = geo.cos[2], geo.sin[2]
-    return torch.stack((cy, sy)), torch.stack((-sy, cy))
+    xp = ops_of(cy)
+    return xp.stack((cy, sy)), xp.stack((-sy, cy))
 
 
 def _angular_rows(geo: _Geometry, qd: torch.Tensor, qdd: torch.Tensor | None = None):
@@ -171,22 +177,24 @@ def _angular_rows(geo: _Geometry, qd: torch.Tensor, qdd: torch.Tensor | None = N
     (w, u), cp, sp = yaw_pair, geo.cos[1], geo.sin[1]
     dr, dp, dy = qd[3:4], qd[4:5], qd[5:6]
     omega = _euler_map(geo, qd[3:], yaw_pair)
-    edot = torch.cat(((u * dy * cp - w * sp * dp) * dr - w * dy * dp, -cp * dp * dr))
+    edot = ops_of(qd).cat(((u * dy * cp - w * sp * dp) * dr - w * dy * dp, -cp * dp * dr))
     return omega, edot if qdd is None else _euler_map(geo, qdd[3:], yaw_pair) + edot
 
 
 def _euler_accel_rows(geo: _Geometry, r: torch.Tensor) -> torch.Tensor:
     """``η̈`` (3, B) solving ``E(η) η̈ = r`` in closed form (valid away from pitch = ±90°), ``r = α − Ė η̇`` (3, B)."""
+    xp = ops_of(r)
     w, u = _yaw_pair(geo)
-    both = torch.stack((w, u)) * r[None, :2]  # (2, 2, B)
+    both = xp.stack((w, u)) * r[None, :2]  # (2, 2, B)
     roll_pitch = both[:, 0] + both[:, 1]
     roll = roll_pitch[:1] / geo.cos[1]
-    return torch.cat((roll, roll_pitch[1:], r[2:] + geo.sin[1] * roll))
+    return xp.cat((roll, roll_pitch[1:], r[2:] + geo.sin[1] * roll))
 
 
 def _twist_jacobian(geo: _Geometry) -> torch.Tensor:
     """``J_x`` (B, 6, 6): row i is ``[s_iᵀ, (R b_i × s_i)ᵀ]``."""
-    return torch.cat((geo.s, _cross(geo.rb, geo.s))).permute(2, 1, 0)
+    xp = ops_of(geo.s)
+    return xp.permute(xp.cat((geo.s, _cross(geo.rb, geo.s))), 2, 1, 0)
 
 
 def _rotation(geo: _Geometry) -> torch.Tensor:

@@ -203,6 +203,10 @@ class StewartParams:
                                            inertia_cols=pt.inertia[:, :, None, None])
         return self._cache[key]
 
+    def arrays(self, dtype: torch.dtype = torch.float64) -> PlantTensors:
+        """:meth:`tensors` on the CPU as NumPy arrays (cached; for the dynamics' NumPy path)."""
+        return _arrays_of(self, dtype)
+
     def replace(self, **changes: Any) -> "StewartParams":
         """A copy with some fields changed (for example a ±20% platform-mass mismatch)."""
         d = self.to_dict()
@@ -306,6 +310,19 @@ class PlantBatch:
                 inertia_cols=self.platform_inertia.to(dtype=dtype, device=device).permute(1, 2, 0)[:, :, None],
             )
         return self._cache[key]
+
+    def arrays(self, dtype: torch.dtype = torch.float64) -> PlantTensors:
+        """:meth:`tensors` on the CPU as NumPy arrays (cached; for the dynamics' NumPy path)."""
+        return _arrays_of(self, dtype)
+
+
+def _arrays_of(params: "StewartParams | PlantBatch", dtype: torch.dtype) -> PlantTensors:
+    """``params.tensors(dtype)`` with every tensor as a NumPy view of it, cached in ``params._cache``."""
+    key = (dtype, "numpy")
+    if key not in params._cache:
+        pt = params.tensors(dtype)
+        params._cache[key] = pt._replace(**{k: v.numpy() for k, v in pt._asdict().items() if isinstance(v, torch.Tensor)})
+    return params._cache[key]
 
 
 def _check_pair(lo: float | None, hi: float | None, name: str) -> None:

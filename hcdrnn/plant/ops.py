@@ -1,0 +1,139 @@
+"""The array operations of the plant's hot path, for torch tensors and for NumPy arrays.
+
+The stacked dynamics (:mod:`hcdrnn.plant.kinematics`, :mod:`hcdrnn.plant.dynamics`) are written once,
+against the namespace :func:`ops_of` picks for their operands. Torch spends a few microseconds on
+every call, NumPy under one, and a batch of a few dozen poses costs a dynamics call some 400 of them;
+so a forward or inverse dynamics call that needs no autograd runs on NumPy views of its tensors
+(:func:`numpy_ready`).
+
+Both namespaces give the same bits. NumPy computes only what rounds the same everywhere: +, −, × and
+÷ element by element (IEEE 754 rounds each correctly), copies and views. What rounds as its
+implementation chooses is computed by torch, on the same memory (``torch.from_numpy``): reductions,
+whose order torch picks by shape; the square root, sine and cosine (torch's vectorised square root
+is not always correctly rounded); the matrix product and the linear solve. ``tests/test_plant.py``
+checks both paths for equal bits.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.autograd.forward_ad as forward_ad
+
+# Largest batch the dynamics run on NumPy: above it the cost per element dominates, where torch's
+# kernels are as fast and may use several threads (``bench/bench_plant.py``).
+NUMPY_MAX_BATCH = 512
+
+
+class _TorchOps:
+    """The hot path's operations on torch tensors."""
+
+    cat = staticmethod(torch.cat)
+    stack = staticmethod(torch.stack)
+    unbind = staticmethod(torch.unbind)
+    roll = staticmethod(torch.roll)
+    sqrt = staticmethod(torch.sqrt)
+    cos = staticmethod(torch.cos)
+    sin = staticmethod(torch.sin)
+    where = staticmethod(torch.where)
+    zeros_like = staticmethod(torch.zeros_like)
+    matmul = staticmethod(torch.matmul)
+    solve = staticmethod(torch.linalg.solve)
+
+    @staticmethod
+    def sum(x: torch.Tensor, dim: int, keepdim: bool = False) -> torch.Tensor:
+        return x.sum(dim, keepdim=keepdim)
+
+    @staticmethod
+    def permute(x: torch.Tensor, *dims: int) -> torch.Tensor:
+        return x.permute(*dims)
+
+    _eyes: dict = {}
+
+    @classmethod
+    def eye3(cls, like: torch.Tensor) -> torch.Tensor:
+        """The (3, 3, 1) boolean identity on ``like``'s device (cached)."""
+        key = like.device
+        if key not in cls._eyes:
+            cls._eyes[key] = torch.eye(3, dtype=torch.bool, device=key)[:, :, None]
+        return cls._eyes[key]
+
+
+def _by_torch(fn):
+    """``fn`` of torch applied to NumPy arrays, on their memory."""
+    return lambda x, *args, **kwargs: fn(torch.from_numpy(x), *args, **kwargs).numpy()
+
+
+class _NumpyOps:
+    """The same operations on NumPy arrays, with torch's rounding (see the module docstring)."""
+
+    where = staticmethod(np.where)
+    zeros_like = staticmethod(np.zeros_like)
+    sqrt = staticmethod(_by_torch(torch.sqrt))
+    cos = staticmethod(_by_torch(torch.cos))
+    sin = staticmethod(_by_torch(torch.sin))
+    sum = staticmethod(_by_torch(_TorchOps.sum))
+    _eye = np.eye(3, dtype=bool)[:, :, None]
+    _rolls: dict = {}
+
+    @staticmethod
+    def cat(arrays, dim: int = 0) -> np.ndarray:
+        return np.concatenate(arrays, axis=dim)
+
+    @staticmethod
+    def stack(arrays, dim: int = 0) -> np.ndarray:
+        """Stacked along a new dimension ``dim`` (the first: assigned into one buffer, faster than ``np.stack``)."""
+        if dim != 0:
+            return np.stack(arrays, axis=dim)
+        out = np.empty((len(arrays), *arrays[0].shape), dtype=arrays[0].dtype)
+        for i, a in enumerate(arrays):
+            out[i] = a
+        return out
+
+    @staticmethod
+    def unbind(x: np.ndarray, dim: int = 0) -> tuple[np.ndarray, ...]:
+        lead = (slice(None),) * dim
+        return tuple(x[(*lead, i)] for i in range(x.shape[dim]))
+
+    @classmethod
+    def roll(cls, x: np.ndarray, shift: int, dim: int) -> np.ndarray:
+        key = (x.shape[dim], shift)
+        if key not in cls._rolls:
+            cls._rolls[key] = (np.arange(x.shape[dim]) - shift) % x.shape[dim]
+        return x.take(cls._rolls[key], axis=dim)
+
+    @staticmethod
+    def permute(x: np.ndarray, *dims: int) -> np.ndarray:
+        return x.transpose(dims)
+
+    @staticmethod
+    def matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return torch.matmul(torch.from_numpy(a), torch.from_numpy(b)).numpy()
+
+    @staticmethod
+    def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return torch.linalg.solve(torch.from_numpy(a), torch.from_numpy(b)).numpy()
+
+    @classmethod
+    def eye3(cls, like: np.ndarray) -> np.ndarray:
+        return cls._eye
+
+
+TORCH, NUMPY = _TorchOps(), _NumpyOps()
+
+
+def ops_of(x) -> _TorchOps | _NumpyOps:
+    """The namespace for operands like ``x``: NumPy's for an ndarray, torch's otherwise."""
+    return NUMPY if isinstance(x, np.ndarray) else TORCH
+
+
+def numpy_ready(*tensors: torch.Tensor) -> bool:
+    """Whether a dynamics call on ``tensors`` (batch-last rows (d, B)) may run on NumPy views of them:
+    small batches of CPU floats that carry no gradient (autograd, forward mode or ``torch.func``)."""
+    grad = torch.is_grad_enabled()
+    for t in tensors:
+        if (t.device.type != "cpu" or t.dtype not in (torch.float64, torch.float32) or t.shape[-1] > NUMPY_MAX_BATCH
+                or (grad and t.requires_grad) or torch._C._functorch.is_functorch_wrapped_tensor(t)
+                or forward_ad.unpack_dual(t).tangent is not None):
+            return False
+    return True
