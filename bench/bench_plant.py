@@ -1,8 +1,9 @@
 """Benchmark the plant: batched inverse dynamics and forward simulation against a per-sample loop.
 
-Run: ``python bench/bench_plant.py [--threads 1] [--batch 4096]``. Prints samples/s of inverse
-dynamics and sample-steps/s of forward simulation (one RK4 sample interval with the default
-substeps), at batch 1 and at a large batch, beside a Python loop over samples.
+Run: ``python bench/bench_plant.py [--threads 1] [--batch 4096] [--compile]``. Prints samples/s of
+inverse dynamics and sample-steps/s of forward simulation (one RK4 sample interval with the default
+substeps), at batch 1 and at a large batch, beside a Python loop over samples; eager calls without
+autograd on batches up to ``hcdrnn.plant.ops.NUMPY_MAX_BATCH`` run on the NumPy path.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--substeps", type=positive(int), default=2, help="RK4 substeps per sample interval")
     parser.add_argument("--dt", type=positive(float), default=0.01, help="sample interval in s (default %(default)s)")
     parser.add_argument("--compile", action="store_true",
-                        help="also time torch.compile'd inverse dynamics (about 20 s of compilation)")
+                        help="also time torch.compile'd inverse dynamics and forward simulation (a minute or more of compilation)")
     args = parser.parse_args(argv)
     try:
         bench(args)
@@ -74,6 +75,10 @@ def bench(args) -> None:
         f = force.expand(n, 6)
         r = rate(lambda: rk4_step(q, qd, f, args.dt, plant, substeps=args.substeps), n)
         rows.append(("forward simulation", "batched", n, r, r / sim_loop))
+    if args.compile:
+        fn = torch.compile(lambda a, b, c: rk4_step(a, b, c, args.dt, plant, substeps=args.substeps), dynamic=False)
+        r = rate(lambda: fn(q, qd, f), args.batch)
+        rows.append(("forward simulation", "compiled", args.batch, r, r / sim_loop))
     print(f"torch {torch.__version__}, {args.threads} thread(s), float64, RK4 substeps={args.substeps}")
     print(f"{'operation':<20} {'mode':<8} {'batch':>7} {'rate (/s)':>14} {'vs loop':>9}")
     for op, mode, n, r, ratio in rows:

@@ -15,7 +15,7 @@ def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
     Pure Python on concrete sizes: :func:`torch.broadcast_shapes` imports sympy on its first call
     (about 0.7 s), which would land on a controller's first real-time step.
     """
-    ndim = max((len(s) for s in shapes), default=0)
+    ndim = max([len(s) for s in shapes] + [0])  # a list, not max(default=): torch.compile traces it
     out = []
     for dims in zip(*((1,) * (ndim - len(s)) + tuple(s) for s in shapes)):
         sizes = {int(d) for d in dims if d != 1}

@@ -466,3 +466,12 @@ def test_numpy_path_is_skipped_where_a_gradient_is_needed(plant):
     h = 1e-6
     fd = (forward_dynamics(q + h * tangent, qd, f, plant) - forward_dynamics(q - h * tangent, qd, f, plant)) / (2 * h)
     assert torch.allclose(jvp, fd, rtol=1e-5, atol=1e-6) and torch.allclose(dual_out, jvp, rtol=1e-12, atol=1e-12)
+
+
+def test_compiled_dynamics_trace_the_torch_path(plant):
+    """Under ``torch.compile`` the dynamics trace torch (no NumPy views of fake tensors) in one graph."""
+    torch._dynamo.reset()
+    q, qd, f = random_states(4, seed=6)
+    fn = torch.compile(lambda a, b, c: forward_dynamics(a, b, c, plant), backend="eager", fullgraph=True)
+    with torch.no_grad():
+        assert torch.allclose(fn(q, qd, f), forward_dynamics(q, qd, f, plant), rtol=1e-12, atol=1e-12)

@@ -129,7 +129,10 @@ def ops_of(x) -> _TorchOps | _NumpyOps:
 
 def numpy_ready(*tensors: torch.Tensor) -> bool:
     """Whether a dynamics call on ``tensors`` (batch-last rows (d, B)) may run on NumPy views of them:
-    small batches of CPU floats that carry no gradient (autograd, forward mode or ``torch.func``)."""
+    small batches of CPU floats that carry no gradient (autograd, forward mode or ``torch.func``),
+    outside ``torch.compile`` (which traces the torch path)."""
+    if torch.compiler.is_compiling():
+        return False
     grad = torch.is_grad_enabled()
     for t in tensors:
         if (t.device.type != "cpu" or t.dtype not in (torch.float64, torch.float32) or t.shape[-1] > NUMPY_MAX_BATCH
