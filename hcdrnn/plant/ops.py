@@ -97,10 +97,12 @@ class _NumpyOps:
 
     @classmethod
     def roll(cls, x: np.ndarray, shift: int, dim: int) -> np.ndarray:
+        """``torch.roll`` as a gather (``np.roll`` costs several times more on small arrays)."""
         key = (x.shape[dim], shift)
-        if key not in cls._rolls:
-            cls._rolls[key] = (np.arange(x.shape[dim]) - shift) % x.shape[dim]
-        return x.take(cls._rolls[key], axis=dim)
+        index = cls._rolls.get(key)
+        if index is None:
+            index = cls._rolls[key] = (np.arange(x.shape[dim]) - shift) % x.shape[dim]
+        return x.take(index, axis=dim)
 
     @staticmethod
     def permute(x: np.ndarray, *dims: int) -> np.ndarray:
@@ -134,9 +136,10 @@ def numpy_ready(*tensors: torch.Tensor) -> bool:
     if torch.compiler.is_compiling():
         return False
     grad = torch.is_grad_enabled()
+    dual = forward_ad._current_level >= 0  # tangents exist only inside a dual level
     for t in tensors:
         if (t.device.type != "cpu" or t.dtype not in (torch.float64, torch.float32) or t.shape[-1] > NUMPY_MAX_BATCH
                 or (grad and t.requires_grad) or torch._C._functorch.is_functorch_wrapped_tensor(t)
-                or forward_ad.unpack_dual(t).tangent is not None):
+                or (dual and forward_ad.unpack_dual(t).tangent is not None)):
             return False
     return True
