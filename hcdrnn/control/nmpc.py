@@ -61,6 +61,7 @@ held at ``u(t−1)`` (the paper's "link 1 only" variant is ``fixed_forces=(2, 3,
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Sequence
@@ -632,6 +633,19 @@ class NMPCController:
         return forces, info
 
 
+@functools.cache
+def _backtracks(count: int) -> tuple[float, ...]:
+    """The line search's step lengths ``1, 1/2, …, 2^−count``."""
+    return tuple(0.5**i for i in range(count + 1))
+
+
+@functools.cache
+def _tolerances(dtype: np.dtype) -> tuple[float, float]:
+    """The active-set solve's relative tolerances in ``dtype``: activity and blocking, and multiplier release."""
+    eps = float(np.finfo(dtype).eps)
+    return max(1e-12, 64 * eps), max(1e-9, 1e3 * eps)
+
+
 class _NumpySolver:
     """The solvers of :class:`NMPCProblem` in NumPy, for predictors with a fast path (``linearise``).
 
@@ -667,6 +681,8 @@ class _NumpySolver:
         self.D = k["D"].numpy()
         self._rate_rows = (math.nan, None)  # (√ρ₂ / u_scale, the Δu residuals' rows of A), built on first use
         self.du, self.lo_u, self.hi_u = (k[key].numpy() for key in ("du", "u_min", "u_max"))
+        self.lower = np.concatenate([-self.du, self.lo_u])  # bounds of C U − [u(t−1); 0; 0], (2n,)
+        self.upper = np.concatenate([self.du, self.hi_u])
         self.use = k["use"].numpy()
         self.cols = np.tile(b["free"].numpy(), problem.hu).astype(self.dtype)  # free columns of A
         self.eye = np.eye(n, dtype=self.dtype)
@@ -696,14 +712,13 @@ class _NumpySolver:
 
     def project(self, U: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """:meth:`NMPCProblem.project` of ``U (..., B, H_u, 6)``."""
-        hold = self.any_held or bool(np.isnan(U).any())  # else the where below is the identity
-        if not hold:  # the box clip is the answer when it meets the rate limits (then each row's interval holds it)
+        if not self.any_held:  # the box clip is the answer when it meets the rate limits (then each row's interval holds it)
             boxed = np.minimum(np.maximum(U, self.u_min), self.u_max)
-            steps = np.diff(boxed, axis=-2, prepend=np.broadcast_to(u_prev[..., None, :], (*boxed.shape[:-2], 1, 6)))
-            if (np.abs(steps) <= self.du_max).all():
+            if self._within_rates(boxed, u_prev):  # (a NaN fails the test)
                 if U.shape[:-2] == u_prev.shape[:-1]:
                     return boxed
                 return np.broadcast_to(boxed, np.broadcast_shapes(U.shape, u_prev.shape[:-1] + (1, 6))).copy()
+        hold = self.any_held or bool(np.isnan(U).any())  # else the where below is the identity
         out, prev = np.empty(np.broadcast_shapes(U.shape, u_prev.shape[:-1] + (1, 6)), dtype=U.dtype), u_prev
         for j in range(U.shape[-2]):
             u = U[..., j, :]
@@ -715,33 +730,55 @@ class _NumpySolver:
             prev = row
         return out
 
+    def _within_rates(self, U: np.ndarray, u_prev: np.ndarray) -> bool:
+        """Whether every step of ``U (..., B, H_u, 6)`` from ``u_prev`` is within ``±Δu_max`` (False on a NaN)."""
+        du = self.du_max
+        return bool((np.abs(U[..., 0, :] - u_prev) <= du).all() and (np.abs(U[..., 1:, :] - U[..., :-1, :]) <= du).all())
+
     def residuals(self, U: np.ndarray, Y: np.ndarray, R: np.ndarray, u_prev: np.ndarray):
         """:meth:`NMPCProblem.residuals` with leading axes: ``r (..., B, m)`` and the active mask (..., B, H_p·6)."""
+        r, above, below = self._residual_vector(U, Y, R, u_prev)
+        return r, ((above > 0) | (below > 0)).reshape(*Y.shape[:-2], -1)
+
+    def _residual_vector(self, U, Y, R, u_prev):
+        """``r``, filled part by part in place (the reference's operations in its order), and the output
+        bounds' excesses ``max(Ŷ − y_max, 0)``, ``max(y_min − Ŷ, 0)``."""
         p = self.problem
-        lead = Y.shape[:-2]
-        e = (R - Y) / p.y_scale * math.sqrt(p.rho1)
-        du = np.concatenate([U[..., :1, :] - u_prev[..., None, :], np.diff(U, axis=-2)], -2) / p.u_scale * math.sqrt(p.rho2)
+        lead, hp6, n = Y.shape[:-2], Y.shape[-2] * 6, U.shape[-2] * 6
+        r = np.empty((*lead, 2 * hp6 + n), dtype=np.result_type(U, Y, R, u_prev))
+        e, du, w = (r[..., a:b].reshape(shape) for a, b, shape in
+                    ((0, hp6, Y.shape), (hp6, hp6 + n, U.shape), (hp6 + n, 2 * hp6 + n, Y.shape)))
+        np.subtract(R, Y, out=e)
+        e /= p.y_scale
+        e *= math.sqrt(p.rho1)
+        np.subtract(U[..., :1, :], u_prev[..., None, :], out=du[..., :1, :])
+        np.subtract(U[..., 1:, :], U[..., :-1, :], out=du[..., 1:, :])
+        du /= p.u_scale
+        du *= math.sqrt(p.rho2)
         above, below = np.maximum(Y - self.y_max, 0.0), np.maximum(self.y_min - Y, 0.0)
-        w = (above - below) / p.y_scale * math.sqrt(p.rho_y)
-        active = ((above > 0) | (below > 0)).reshape(*lead, -1)
-        return np.concatenate([e.reshape(*lead, -1), du.reshape(*lead, -1), w.reshape(*lead, -1)], -1), active
+        np.subtract(above, below, out=w)
+        w /= p.y_scale
+        w *= math.sqrt(p.rho_y)
+        return r, above, below
 
     def cost(self, U, Y, R, u_prev) -> np.ndarray:
-        r = self.residuals(U, Y, R, u_prev)[0]
+        r = self._residual_vector(U, Y, R, u_prev)[0]
         return np.einsum("...i,...i->...", r, r)
 
     def residual_jacobian(self, jac: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """``∂r/∂U (B, m, n)`` from ``∂Ŷ/∂U`` and the active bound mask, filled block by block."""
         p = self.problem
-        n = jac.shape[-1]
-        a_e = -math.sqrt(p.rho1) / p.y_scale * jac
+        batch, hp6, n = jac.shape
         scale = math.sqrt(p.rho2) / p.u_scale
         if self._rate_rows[0] != scale:
             self._rate_rows = (scale, scale * self.D[None])
-        rows = self._rate_rows[1]
-        a_d = rows if jac.shape[0] == 1 else np.broadcast_to(rows, (jac.shape[0], n, n))
-        a_w = math.sqrt(p.rho_y) / p.y_scale * active[..., None].astype(jac.dtype) * jac
-        a = np.concatenate([a_e, a_d, a_w], 1)
-        return a * self.cols if p.fixed_forces else a
+        a = np.empty((batch, 2 * hp6 + n, n), dtype=jac.dtype)
+        np.multiply(jac, -math.sqrt(p.rho1) / p.y_scale, out=a[:, :hp6])
+        a[:, hp6 : hp6 + n] = self._rate_rows[1]
+        np.multiply(jac, math.sqrt(p.rho_y) / p.y_scale * active[..., None].astype(jac.dtype), out=a[:, hp6 + n :])
+        if p.fixed_forces:
+            a *= self.cols
+        return a
 
     # ------------------------------------------------------------------ solve
     def solve(self, reference: Tensor, u_prev: Tensor, initial_guess: Tensor | None):
@@ -792,29 +829,21 @@ class _NumpySolver:
         batch, n = A.shape[0], A.shape[-1]
         dt, C, use = A.dtype, self.C, self.use
         Uf = U.reshape(batch, n)
-        v = Uf.copy()
-        v[:, 6:] -= Uf[:, :-6]
-        v[:, :6] -= u_prev  # D U − [u(t−1); 0]
-        lo = np.minimum(np.concatenate([-self.du - v, self.lo_u - Uf], 1), 0.0)
-        hi = np.maximum(np.concatenate([self.du - v, self.hi_u - Uf], 1), 0.0)
-        rel = max(1e-12, 64 * np.finfo(dt).eps)
-        scale = 1.0 + np.maximum(np.abs(Uf).max(1), np.abs(u_prev).max(1))[:, None]
+        lo, hi = self._step_bounds(Uf, u_prev)
+        rel, release_tol = _tolerances(dt)
+        tol = rel * (1.0 + np.maximum(np.abs(Uf).max(1), np.abs(u_prev).max(1))[:, None])  # activity, N
         At = A.transpose(0, 2, 1)
         g0 = (At @ r[..., None])[..., 0]
         H = At @ A + p.damping * self.eye
-        slope = g0 @ C.T
-        state = np.where(use & (lo >= -rel * scale) & (slope > 0), -1, 0)
-        state = np.where(use & (hi <= rel * scale) & (lo < -rel * scale) & (slope < 0), 1, state)
-        grounded = np.ones((batch, 6), dtype=bool)
-        for j in range(n // 6 if state.any() else 0):  # (nothing to keep independent when nothing works)
-            rate, box = slice(6 * j, 6 * j + 6), slice(n + 6 * j, n + 6 * j + 6)
-            grounded = grounded & (state[:, rate] != 0)
-            state[:, box] = np.where(grounded, 0, state[:, box])
-            grounded = grounded | (state[:, box] != 0)
-        if not state.any():  # the first round from an empty working set: the model's free minimiser, if feasible
+        if (lo < -tol).all() and (hi > tol).all():  # no limit near its bound: the working set at δ = 0 is empty
+            state = None
+        else:
+            state = self._initial_working_set(lo, hi, tol, g0 @ C.T)
+        if state is None or not state.any():  # the first round from an empty working set: the model's free minimiser, if feasible
             free = self._free_step(H, g0, lo, hi, rel)
             if free is not None:
                 return self.project(U + free.reshape(U.shape), u_prev) - U
+            state = np.zeros((batch, 2 * n), dtype=np.int64) if state is None else state
         # ‖r + A δ‖² = ‖Q₀ᵀr + R₀ δ‖² + const (A = Q₀R₀): each round's least squares on R₀ (n rows), not A
         Q0, R0 = np.linalg.qr(A)
         b0 = (Q0.transpose(0, 2, 1) @ r[..., None])[..., 0]
@@ -854,12 +883,38 @@ class _NumpySolver:
             drop = wrong.argmax(1)
             worst = wrong[np.arange(batch), drop]
             check = ~blocked & ~done
-            release = check & (worst > max(1e-9, 1e3 * np.finfo(dt).eps) * (1.0 + np.abs(grad).max(1)))
+            release = check & (worst > release_tol * (1.0 + np.abs(grad).max(1)))
             state = np.where((diag == drop[:, None]) & release[:, None], 0, state)
             done = done | (check & ~release)
             if done.all():
                 break
         return self.project(U + delta.reshape(U.shape), u_prev) - U
+
+    def _step_bounds(self, Uf: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds ``lo ≤ 0 ≤ hi`` (B, 2n) of ``C δ`` at the plan ``Uf (B, n)``: the rates' room about
+        ``D U − [u(t−1); 0]``, then the box's about ``U``."""
+        n = Uf.shape[1]
+        at = np.empty((Uf.shape[0], 2 * n), dtype=Uf.dtype)  # C U − [u(t−1); 0; 0]
+        at[:, :n] = Uf
+        at[:, 6:n] -= Uf[:, :-6]
+        at[:, :6] -= u_prev
+        at[:, n:] = Uf
+        return np.minimum(self.lower - at, 0.0), np.maximum(self.upper - at, 0.0)
+
+    def _initial_working_set(self, lo, hi, tol, slope) -> np.ndarray:
+        """The working set at ``δ = 0`` (state −1: at the lower bound, +1: at the upper one, 0: off), (B, 2n):
+        the limits within ``tol`` of a bound that the steepest descent ``−slope`` pushes against, kept
+        linearly independent (:meth:`NMPCProblem._active_set_step`)."""
+        use, n = self.use, lo.shape[1] // 2
+        state = np.where(use & (lo >= -tol) & (slope > 0), -1, 0)
+        state = np.where(use & (hi <= tol) & (lo < -tol) & (slope < 0), 1, state)
+        grounded = np.ones((lo.shape[0], 6), dtype=bool)
+        for j in range(n // 6 if state.any() else 0):  # (nothing to keep independent when nothing works)
+            rate, box = slice(6 * j, 6 * j + 6), slice(n + 6 * j, n + 6 * j + 6)
+            grounded = grounded & (state[:, rate] != 0)
+            state[:, box] = np.where(grounded, 0, state[:, box])
+            grounded = grounded | (state[:, box] != 0)
+        return state
 
     def _working_set(self, work: np.ndarray, target: np.ndarray):
         """The working rows' system ``C_W C_Wᵀ X = [C_W, bounds]``, on the working rows only (gathered first,
@@ -894,16 +949,15 @@ class _NumpySolver:
         delta = -np.linalg.solve(H, g0[..., None])[..., 0]
         q = delta @ self.C.T
         eps = rel * (1.0 + np.abs(delta).max(1, keepdims=True))
-        room = np.maximum(np.where(q < 0, -lo, hi), 0.0)
-        blocked = self.use & (np.abs(q) > eps) & (room < np.abs(q))
-        return None if blocked.any() else delta
+        beyond = (q < lo) | (q > hi)  # (lo ≤ 0 ≤ hi: the room towards q's side is less than |q|)
+        return None if (beyond & (np.abs(q) > eps) & self.use).any() else delta
 
     def gauss_newton(self, U, R, u_prev):
         p = self.problem
         batch, n = U.shape[0], U.shape[1] * 6
         converged = np.zeros(batch, dtype=bool)
         Y = None
-        alphas = [0.5**i for i in range(p.max_backtracks + 1)]
+        alphas = _backtracks(p.max_backtracks)
         for it in range(1, p.iterations + 1):
             out = self.linearise(U)
             if out is None:
@@ -918,7 +972,7 @@ class _NumpySolver:
             delta = self.active_set_step(U, r, A, u_prev, rounds=4 * n)
             full = U + delta
             done = converged | ~ok
-            U_new, Y_new, J_new = U.copy(), Y.copy(), cost0.copy()
+            U_new, Y_new, J_new = U, Y, cost0  # (replaced, never written in place)
             step_converged, accepted = np.zeros(batch, dtype=bool), np.zeros(batch, dtype=bool)
             cands = [self.project(full, u_prev)]
             preds = [self.linearise(cands[0], jacobian=False)[0]]

@@ -35,6 +35,7 @@ correct. Leading axes of ``forces`` broadcast against the context's batch, as fo
 from __future__ import annotations
 
 from collections.abc import Callable
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -117,7 +118,9 @@ class ArrayLinearisation:
         self.pose_mean, self.pose_scale = _np(array.pose_mean), _np(array.pose_scale)
         self.force_mean, self.force_scale = _np(array.force_mean), _np(array.force_scale)
         self._split_rows(cfg.n_y * 6)
-        self._seeded: tuple[np.ndarray, tuple] | None = None  # (seed, its constant tangent drive)
+        self._seeded: dict[int, tuple[np.ndarray, tuple]] = {}  # id(seed): (seed, its constant tangent drive)
+        self._workspaces: dict[tuple, SimpleNamespace] = {}  # (lead, dtype): buffers of __call__
+        self.tangent_scale = np.tile(self.pose_scale, hp)[:, None]  # ∂Ŷ/∂P, (hp·6, 1)
 
     def _split_rows(self, ny6: int) -> None:
         """Split every ``R_k`` by the parts of ``Z``: measured history (fixed within a solve), planned
@@ -184,35 +187,55 @@ class ArrayLinearisation:
                  seed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """``Ŷ (..., B, hp, 6)`` and, given ``seed = ∂F/∂U`` (hp·6, n), ``∂Ŷ/∂U (..., B, hp·6, n)``.
 
-        ``forces`` ``F = [u(t) … u(t+hp−1)]`` ``(..., B, hp, 6)``; the context's batch is ``B``.
+        ``forces`` ``F = [u(t) … u(t+hp−1)]`` ``(..., B, hp, 6)``; the context's batch is ``B``. The levels
+        are evaluated in place in :meth:`_workspace` buffers (the returned arrays are new).
         """
         lead = forces.shape[:-2]
         fut = ((forces - self.force_mean) / self.force_scale).reshape(*lead, -1)
-        K6 = 6 * self.K
-        base = (ctx["base"] + fut @ self.fut_rows).reshape(*lead, self.hp, K6 + 6)  # R_k Z without predictions
-        P = np.empty((*lead, 6 * self.hp), dtype=base.dtype)  # the levels' normalised predictions
+        ws = self._workspace(lead, np.result_type(ctx["base"], fut))
+        np.matmul(fut, self.fut_rows, out=ws.base)
+        ws.base += ctx["base"]  # R_k Z of every level without the predictions
         grad = seed is not None
-        coefs = np.empty((*lead, self.hp, 6, self.K), dtype=base.dtype) if grad else None
-        for k in range(self.hp):
-            g = slice(6 * k, 6 * k + 6)
-            s = base[..., k, :] if k == 0 else base[..., k, :] + P[..., : 6 * k] @ self.pred_rows[k]
-            drive = s[..., :K6].reshape(*lead, 6, self.K)
+        for k, (s, drive, affine, earlier, out, head) in enumerate(ws.levels):
+            if k:
+                s += earlier @ self.pred_rows[k]
             if self.kind == "drnn":  # tanh of the drive (the context term is in it, :meth:`state_terms`)
-                gamma = np.tanh(drive)
-                P[..., g] = s[..., K6:] + (self.w_levels[k] * gamma).sum(-1)
-                if grad:
-                    coefs[..., k, :, :] = gamma  # turned into the drive gradient below, all levels at once
+                np.tanh(drive, out=head)  # turned into the drive gradient below, all levels at once
+                np.multiply(self.w_levels[k], head, out=ws.product)
+                np.add(affine, np.add.reduce(ws.product, -1, out=ws.readout), out=out)
                 continue
-            y, coef = self._head(drive, ctx, g, grad)
-            P[..., g] = s[..., K6:] + y
+            y, coef = self._head(drive, ctx, slice(6 * k, 6 * k + 6), grad)
+            np.add(affine, y, out=out)
             if grad:
-                coefs[..., k, :, :] = coef
-        if grad and self.kind == "drnn":
-            coefs = self.w_levels * (1.0 - coefs * coefs)
-        Y = self.pose_mean + self.pose_scale * P.reshape(*lead, self.hp, 6)
-        if coefs is None:
+                head[...] = coef
+        Y = self.pose_mean + self.pose_scale * ws.P.reshape(*lead, self.hp, 6)
+        if not grad:
             return Y, None
-        return Y, np.tile(self.pose_scale, self.hp)[:, None] * self._tangents(coefs, seed)
+        coefs = self.w_levels * (1.0 - ws.heads * ws.heads) if self.kind == "drnn" else ws.heads
+        return Y, self.tangent_scale * self._tangents(coefs, seed)
+
+    def _workspace(self, lead: tuple[int, ...], dtype: np.dtype) -> SimpleNamespace:
+        """Buffers of one evaluation for forces of leading shape ``lead`` (built once per shape and dtype):
+        ``base`` every level's ``R_k Z`` (..., hp·(6K + 6)), ``P`` the normalised predictions (..., hp·6),
+        ``heads`` the tanh of the drives (DRNN) or the heads' drive gradients (..., hp, 6, K), and per level
+        the views (``R_k Z``, its drive (..., 6, K), its affine part, the earlier predictions, this level's
+        predictions, its ``heads``). Evaluations write into them, so one instance serves one thread."""
+        key = (lead, dtype)
+        ws = self._workspaces.get(key)
+        if ws is None:
+            if len(self._workspaces) >= 8:
+                self._workspaces.clear()
+            hp, K, K6 = self.hp, self.K, 6 * self.K
+            base = np.empty((*lead, hp * (K6 + 6)), dtype=dtype)
+            rows = base.reshape(*lead, hp, K6 + 6)
+            P = np.empty((*lead, 6 * hp), dtype=dtype)
+            heads = np.empty((*lead, hp, 6, K), dtype=dtype)
+            levels = [(rows[..., k, :], rows[..., k, :K6].reshape(*lead, 6, K), rows[..., k, K6:], P[..., : 6 * k],
+                       P[..., 6 * k : 6 * k + 6], heads[..., k, :, :]) for k in range(hp)]
+            ws = self._workspaces[key] = SimpleNamespace(
+                base=base, P=P, heads=heads, levels=levels, product=np.empty((*lead, 6, K), dtype=dtype),
+                readout=np.empty((*lead, 6), dtype=dtype))
+        return ws
 
     def _tangents(self, coefs: np.ndarray, seed: np.ndarray) -> np.ndarray:
         """``∂P/∂U (..., hp·6, n)`` of the normalised predictions from the levels' drive gradients ``coefs``.
@@ -233,12 +256,15 @@ class ArrayLinearisation:
 
     def _seed_drive(self, seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``R_k`` applied to the planned forces' tangents ``seed / σ_u``: its affine rows ``(hp, 6, n)`` and
-        drive rows ``(hp, 6, K, n)`` (constant for one seed; cached)."""
-        if self._seeded is None or self._seeded[0] is not seed:
+        drive rows ``(hp, 6, K, n)`` (constant for one seed; cached for the last few seeds seen)."""
+        hit = self._seeded.get(id(seed))
+        if hit is None or hit[0] is not seed:
             rows = (self.fut_rows.T @ (seed / np.tile(self.force_scale, self.hp)[:, None])).reshape(self.hp, -1, seed.shape[-1])
             K6 = 6 * self.K
-            self._seeded = (seed, (rows[:, K6:], rows[:, :K6].reshape(self.hp, 6, self.K, -1)))
-        return self._seeded[1]
+            if len(self._seeded) >= 8:
+                self._seeded.clear()
+            hit = self._seeded[id(seed)] = (seed, (rows[:, K6:], rows[:, :K6].reshape(self.hp, 6, self.K, -1)))
+        return hit[1]
 
     def _head(self, drive: np.ndarray, ctx: dict[str, np.ndarray], g: slice,
               grad: bool) -> tuple[np.ndarray, np.ndarray | None]:
