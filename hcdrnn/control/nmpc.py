@@ -633,6 +633,13 @@ class NMPCController:
         return forces, info
 
 
+def _numpy(x: Tensor, dtype: torch.dtype) -> np.ndarray:
+    """``x.detach().to(dtype).numpy()`` without the steps that change nothing (each one a torch dispatch)."""
+    if x.requires_grad:
+        x = x.detach()
+    return (x if x.dtype == dtype else x.to(dtype)).numpy()
+
+
 @functools.cache
 def _backtracks(count: int) -> tuple[float, ...]:
     """The line search's step lengths ``1, 1/2, …, 2^−count``."""
@@ -786,9 +793,10 @@ class _NumpySolver:
         p = self.problem
         if not self._bind():
             return None
-        R = reference.detach().to(p.dtype).numpy()
-        u = self.clip_previous(u_prev.detach().to(p.dtype).numpy())
-        U = np.repeat(u[:, None], p.hu, 1) if initial_guess is None else initial_guess.detach().to(p.dtype).numpy()
+        dtype = p.dtype
+        R = _numpy(reference, dtype)
+        u = self.clip_previous(_numpy(u_prev, dtype))
+        U = np.repeat(u[:, None], p.hu, 1) if initial_guess is None else _numpy(initial_guess, dtype)
         U = self.project(U, u)
         try:
             run = self.paper if p.solver == "paper" else self.gauss_newton
@@ -988,8 +996,11 @@ class _NumpySolver:
                 pred = cost0 - np.einsum("bi,bi->b", res, res)
                 cc = self.cost(cand, Yc, R, u_prev)
                 good = np.isfinite(cc) & (pred > 0) & (cost0 - cc >= 1e-4 * pred) & ~done & ~accepted
-                U_new, Y_new = np.where(good[:, None, None], cand, U_new), np.where(good[:, None, None], Yc, Y_new)
-                J_new = np.where(good, cc, J_new)
+                if good.all():
+                    U_new, Y_new, J_new = cand, Yc, cc
+                else:
+                    U_new, Y_new = np.where(good[:, None, None], cand, U_new), np.where(good[:, None, None], Yc, Y_new)
+                    J_new = np.where(good, cc, J_new)
                 exact = (alpha == 1.0) & (np.abs(cand - full) <= 1e-12).reshape(batch, -1).all(1)
                 exact &= np.abs((cost0 - cc) - pred) <= p.tol * (1 + cost0)
                 small = np.abs(step).max(1) <= p.tol

@@ -38,7 +38,8 @@ from torch import Tensor
 from torch.utils._pytree import tree_flatten, tree_map, tree_unflatten
 
 from hcdrnn.control.base import Measurement
-from hcdrnn.control.sensitivity import AffineMap, ArrayLinearisation, cached, context_key, supported_member
+from hcdrnn.control.sensitivity import (AffineMap, ArrayLinearisation, cached, context_key, supported_member,
+                                        tensor_leaves)
 from hcdrnn.errors import ConfigError
 from hcdrnn.plant.dynamics import forward_dynamics
 from hcdrnn.plant.params import StewartParams
@@ -223,10 +224,18 @@ class ArrayPredictor(_HistoryPredictor):
             return None
         if lin.version != self._array_version():  # the array was modified in place since: rebuild
             lin = self._sensitivity = ArrayLinearisation(self.array, self.hp)
-        terms = cached(self, (lin, *context_key(self.state)), lambda: lin.state_terms(self.state), slot="_state_terms")
+        terms = cached(self, (lin, *self._state_key()), lambda: lin.state_terms(self.state), slot="_state_terms")
         ctx = cached(self, (lin, terms, *context_key(self.pose_hist, self.force_hist)),
                      lambda: lin.context(self.pose_hist, self.force_hist, terms))
         return functools.partial(lin, ctx)
+
+    def _state_key(self) -> tuple[Any, tuple[int, ...]]:
+        """``(state, its tensors' version counters)``, a cache key of the recurrent state. Its tensors are listed
+        once per state object: states are tuples of member states (tuples of tensors), never rebuilt in place."""
+        state = self.state
+        if self._state_leaves[0] is not state:
+            self._state_leaves = (state, tensor_leaves(state))
+        return state, tuple(leaf._version for leaf in self._state_leaves[1])
 
     def _array_version(self) -> tuple[int, ...]:
         """:func:`~hcdrnn.control.sensitivity.module_version` of the array (its in-place modification
@@ -272,6 +281,7 @@ class ArrayPredictor(_HistoryPredictor):
         self.state: Any = None
         self._initial: tuple[tuple, Any] | None = None
         self._last_eval: tuple[Tensor, Any] | None = None  # (forces, state after) of the last plain predict
+        self._state_leaves: tuple[Any, list[Tensor]] = (None, [])  # (state, its tensors): _state_key
 
     def observe(self, measurement: Measurement, last_force: Tensor) -> None:
         if self.pose_hist is None or self.state_mode == "initial":

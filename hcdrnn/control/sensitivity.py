@@ -45,7 +45,7 @@ from torch import Tensor, nn
 from hcdrnn.models.baselines import GRU, MLP
 from hcdrnn.models.drnn import DRNN, HCDRNN
 
-__all__ = ["AffineMap", "ArrayLinearisation", "module_version", "supported_member"]
+__all__ = ["AffineMap", "ArrayLinearisation", "module_version", "supported_member", "tensor_leaves"]
 
 
 def module_version(module: nn.Module) -> tuple[int, ...]:
@@ -117,6 +117,8 @@ class ArrayLinearisation:
             self.b_hh = None if member.b_hh is None else p["b_hh"]
         self.pose_mean, self.pose_scale = _np(array.pose_mean), _np(array.pose_scale)
         self.force_mean, self.force_scale = _np(array.force_mean), _np(array.force_scale)
+        stack = lambda pose, force: np.concatenate([np.tile(pose, cfg.n_y), np.tile(force, cfg.n_u - 1)])  # noqa: E731
+        self.hist_mean, self.hist_scale = stack(self.pose_mean, self.force_mean), stack(self.pose_scale, self.force_scale)
         self._split_rows(cfg.n_y * 6)
         self._seeded: dict[int, tuple[np.ndarray, tuple]] = {}  # id(seed): (seed, its constant tangent drive)
         self._workspaces: dict[tuple, SimpleNamespace] = {}  # (lead, dtype): buffers of __call__
@@ -174,9 +176,9 @@ class ArrayLinearisation:
         """NumPy constants of one solve: the history and bias part of every level's ``R_k Z`` (with the
         state's drive offset of :meth:`state_terms` ``terms``) and the other state terms."""
         ph, fh = _np(pose_hist), _np(force_hist)
-        y = (ph[..., ph.shape[-2] - self.n_y :, :] - self.pose_mean) / self.pose_scale  # (B, n_y, 6)
-        u = (fh[..., fh.shape[-2] - (self.n_u - 1) :, :] - self.force_mean) / self.force_scale
-        hist = np.concatenate([y.reshape(*y.shape[:-2], -1), u.reshape(*u.shape[:-2], -1)], -1)
+        y = ph[..., ph.shape[-2] - self.n_y :, :].reshape(*ph.shape[:-2], -1)  # (B, n_y·6)
+        u = fh[..., fh.shape[-2] - (self.n_u - 1) :, :].reshape(*fh.shape[:-2], -1)
+        hist = (np.concatenate([y, u], -1) - self.hist_mean) / self.hist_scale  # normalised
         base = hist @ self.hist_rows + self.hist_bias  # (B, hp·(6K + 6))
         out = {key: value for key, value in terms.items() if key != "offset"}
         out["base"] = base + terms["offset"] if "offset" in terms else base
@@ -338,19 +340,22 @@ class AffineMap:
 
 
 def cached(owner: Any, key: tuple, build: Callable[[], Any], slot: str = "_fast_cache") -> Any:
-    """``build()`` memoised on ``owner`` under ``key`` (the key's objects are held, so ids stay unique)."""
+    """``build()`` memoised on ``owner`` under ``key``: entries match when they are the same object, or equal
+    tuples of ints (version counters). The key's objects are held, so ids stay unique."""
     hit = getattr(owner, slot, None)
-    same = lambda a, b: a is b or (type(a) is int and type(b) is int and a == b)  # noqa: E731
-    if hit is not None and len(hit[0]) == len(key) and all(same(a, b) for a, b in zip(hit[0], key)):
+    if hit is not None and len(hit[0]) == len(key) and all(map(_same_entry, hit[0], key)):
         return hit[1]
     value = build()
     setattr(owner, slot, (key, value))
     return value
 
 
-def context_key(*trees: Any) -> tuple:
-    """The tensors of ``trees`` (tensors and nested tuples of them) and their version counters: equal keys
-    mean the same, unmodified context."""
+def _same_entry(a: Any, b: Any) -> bool:
+    return a is b or (type(a) is tuple and type(b) is tuple and a == b)
+
+
+def tensor_leaves(*trees: Any) -> list[Tensor]:
+    """The tensors of ``trees`` (tensors and nested tuples of them)."""
     leaves, todo = [], list(trees)
     while todo:
         x = todo.pop()
@@ -358,4 +363,11 @@ def context_key(*trees: Any) -> tuple:
             leaves.append(x)
         else:
             todo.extend(x)
-    return (*leaves, *(leaf._version for leaf in leaves))
+    return leaves
+
+
+def context_key(*trees: Any) -> tuple:
+    """The tensors of ``trees`` (:func:`tensor_leaves`) and the tuple of their version counters: equal keys
+    (:func:`cached`) mean the same, unmodified context."""
+    leaves = tensor_leaves(*trees)
+    return (*leaves, tuple(leaf._version for leaf in leaves))
