@@ -753,8 +753,7 @@ class _NumpySolver:
         p = self.problem
         lead, hp6, n = Y.shape[:-2], Y.shape[-2] * 6, U.shape[-2] * 6
         r = np.empty((*lead, 2 * hp6 + n), dtype=np.result_type(U, Y, R, u_prev))
-        e, du, w = (r[..., a:b].reshape(shape) for a, b, shape in
-                    ((0, hp6, Y.shape), (hp6, hp6 + n, U.shape), (hp6 + n, 2 * hp6 + n, Y.shape)))
+        e, du, w = r[..., :hp6].reshape(Y.shape), r[..., hp6 : hp6 + n].reshape(U.shape), r[..., hp6 + n :].reshape(Y.shape)
         np.subtract(R, Y, out=e)
         e /= p.y_scale
         e *= math.sqrt(p.rho1)
@@ -965,7 +964,6 @@ class _NumpySolver:
         batch, n = U.shape[0], U.shape[1] * 6
         converged = np.zeros(batch, dtype=bool)
         Y = None
-        alphas = _backtracks(p.max_backtracks)
         for it in range(1, p.iterations + 1):
             out = self.linearise(U)
             if out is None:
@@ -974,47 +972,56 @@ class _NumpySolver:
             r, active = self.residuals(U, Y, R, u_prev)
             cost0 = np.einsum("bi,bi->b", r, r)
             A = self.residual_jacobian(jac, active)
-            ok = np.isfinite(A).reshape(batch, -1).all(1) & np.isfinite(r).all(1)
+            ok = np.isfinite(A).all((1, 2)) & np.isfinite(r).all(1)
             if not ok.all():
                 A, r = np.where(ok[:, None, None], A, 0.0), np.where(ok[:, None], r, 0.0)
             delta = self.active_set_step(U, r, A, u_prev, rounds=4 * n)
-            full = U + delta
-            done = converged | ~ok
-            U_new, Y_new, J_new = U, Y, cost0  # (replaced, never written in place)
-            step_converged, accepted = np.zeros(batch, dtype=bool), np.zeros(batch, dtype=bool)
-            cands = [self.project(full, u_prev)]
-            preds = [self.linearise(cands[0], jacobian=False)[0]]
-            for i, alpha in enumerate(alphas):
-                if i == 1:  # the backtracks, all at once
-                    rest = self.project(U + np.asarray(alphas[1:], dtype=U.dtype)[:, None, None, None] * delta, u_prev)
-                    Yr = self.linearise(rest, jacobian=False)[0]
-                    cands += list(rest)
-                    preds += list(Yr)
-                cand, Yc = cands[i], preds[i]
-                step = (cand - U).reshape(batch, n)
-                res = r + (A @ step[..., None])[..., 0]
-                pred = cost0 - np.einsum("bi,bi->b", res, res)
-                cc = self.cost(cand, Yc, R, u_prev)
-                good = np.isfinite(cc) & (pred > 0) & (cost0 - cc >= 1e-4 * pred) & ~done & ~accepted
-                if good.all():
-                    U_new, Y_new, J_new = cand, Yc, cc
-                else:
-                    U_new, Y_new = np.where(good[:, None, None], cand, U_new), np.where(good[:, None, None], Yc, Y_new)
-                    J_new = np.where(good, cc, J_new)
-                exact = (alpha == 1.0) & (np.abs(cand - full) <= 1e-12).reshape(batch, -1).all(1)
-                exact &= np.abs((cost0 - cc) - pred) <= p.tol * (1 + cost0)
-                small = np.abs(step).max(1) <= p.tol
-                step_converged |= good & (exact | small)
-                accepted |= good
-                if (accepted | done).all():
-                    break
-            stalled = ~accepted & ~done & ok
+            U_new, Y_new, J, stalled, step_converged = self._line_search(U, Y, delta, r, A, cost0, converged | ~ok,
+                                                                         R, u_prev)
             converged = converged | step_converged
             if stalled.any():  # no decrease: converged where the model predicts none either
                 res = r + (A @ delta.reshape(batch, n)[..., None])[..., 0]
                 converged |= stalled & (np.abs(cost0 - np.einsum("bi,bi->b", res, res)) <= p.tol * (1 + cost0))
             finished = converged | ~ok | stalled
-            U, Y, J = U_new, Y_new, J_new
+            U, Y = U_new, Y_new
             if finished.all():
                 break
         return U, Y, it, converged, J
+
+    def _line_search(self, U, Y, delta, r, A, cost0, done, R, u_prev):
+        """Backtracking along ``U + α δ``, ``α = 1, 1/2, …`` (each projected): a row takes the first candidate whose
+        true decrease is at least 1e−4 of the model's (Armijo), rows in ``done`` none. The full step is evaluated
+        alone, the backtracks, if a row needs them, in one batch. Returns the plans, predictions and costs with
+        the accepted rows replaced, the rows that found no step (stalled) and the rows that converged."""
+        p = self.problem
+        batch, n = U.shape[0], U.shape[1] * 6
+        full = U + delta
+        cand = self.project(full, u_prev)
+        Yc = self.linearise(cand, jacobian=False)[0]
+        U_new, Y_new, J_new = U, Y, cost0  # (replaced, never written in place)
+        pending, step_converged = ~done, np.zeros(batch, dtype=bool)
+        alphas = _backtracks(p.max_backtracks)
+        for i, alpha in enumerate(alphas):
+            if i == 1:  # the backtracks, all at once
+                rest = self.project(U + np.asarray(alphas[1:], dtype=U.dtype)[:, None, None, None] * delta, u_prev)
+                Yr = self.linearise(rest, jacobian=False)[0]
+            if i:
+                cand, Yc = rest[i - 1], Yr[i - 1]
+            step = (cand - U).reshape(batch, n)
+            res = r + (A @ step[..., None])[..., 0]
+            pred = cost0 - np.einsum("bi,bi->b", res, res)  # the model's decrease
+            cc = self.cost(cand, Yc, R, u_prev)
+            good = np.isfinite(cc) & (pred > 0) & (cost0 - cc >= 1e-4 * pred) & pending
+            if good.all():
+                U_new, Y_new, J_new = cand, Yc, cc
+            elif good.any():
+                U_new, Y_new = np.where(good[:, None, None], cand, U_new), np.where(good[:, None, None], Yc, Y_new)
+                J_new = np.where(good, cc, J_new)
+            small = np.abs(step).max(1) <= p.tol
+            if alpha == 1.0:  # or the model's own step, its decrease as predicted
+                small |= (np.abs(cand - full) <= 1e-12).all((1, 2)) & (np.abs((cost0 - cc) - pred) <= p.tol * (1 + cost0))
+            step_converged |= good & small
+            pending = pending & ~good
+            if not pending.any():
+                break
+        return U_new, Y_new, J_new, pending, step_converged

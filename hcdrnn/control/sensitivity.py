@@ -59,7 +59,10 @@ def supported_member(member: nn.Module) -> bool:
 
 
 def _np(x: Tensor) -> np.ndarray:
-    return x.detach().cpu().numpy()
+    """``x.detach().cpu().numpy()`` without the steps that change nothing (each one a torch dispatch)."""
+    if x.requires_grad:
+        x = x.detach()
+    return (x if x.device.type == "cpu" else x.cpu()).numpy()
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
