@@ -640,6 +640,16 @@ def _numpy(x: Tensor, dtype: torch.dtype) -> np.ndarray:
     return (x if x.dtype == dtype else x.to(dtype)).numpy()
 
 
+def _every(x: np.ndarray) -> bool:
+    """``x.all()``, by a count of the nonzero entries (cheaper than a reduction on small arrays)."""
+    return np.count_nonzero(x) == x.size
+
+
+def _some(x: np.ndarray) -> bool:
+    """``x.any()``, by a count of the nonzero entries."""
+    return np.count_nonzero(x) > 0
+
+
 @functools.cache
 def _backtracks(count: int) -> tuple[float, ...]:
     """The line search's step lengths ``1, 1/2, …, 2^−count``."""
@@ -725,7 +735,7 @@ class _NumpySolver:
                 if U.shape[:-2] == u_prev.shape[:-1]:
                     return boxed
                 return np.broadcast_to(boxed, np.broadcast_shapes(U.shape, u_prev.shape[:-1] + (1, 6))).copy()
-        hold = self.any_held or bool(np.isnan(U).any())  # else the where below is the identity
+        hold = self.any_held or _some(np.isnan(U))  # else the where below is the identity
         out, prev = np.empty(np.broadcast_shapes(U.shape, u_prev.shape[:-1] + (1, 6)), dtype=U.dtype), u_prev
         for j in range(U.shape[-2]):
             u = U[..., j, :]
@@ -739,8 +749,10 @@ class _NumpySolver:
 
     def _within_rates(self, U: np.ndarray, u_prev: np.ndarray) -> bool:
         """Whether every step of ``U (..., B, H_u, 6)`` from ``u_prev`` is within ``±Δu_max`` (False on a NaN)."""
-        du = self.du_max
-        return bool((np.abs(U[..., 0, :] - u_prev) <= du).all() and (np.abs(U[..., 1:, :] - U[..., :-1, :]) <= du).all())
+        steps = np.empty(U.shape, dtype=np.result_type(U, u_prev))
+        np.subtract(U[..., :1, :], u_prev[..., None, :], out=steps[..., :1, :])
+        np.subtract(U[..., 1:, :], U[..., :-1, :], out=steps[..., 1:, :])
+        return _every(np.abs(steps, out=steps) <= self.du_max)
 
     def residuals(self, U: np.ndarray, Y: np.ndarray, R: np.ndarray, u_prev: np.ndarray):
         """:meth:`NMPCProblem.residuals` with leading axes: ``r (..., B, m)`` and the active mask (..., B, H_p·6)."""
@@ -806,7 +818,7 @@ class _NumpySolver:
             return None
         U, Y, iterations, converged = out[:4]
         cost = out[4] if len(out) > 4 else self.cost(U, Y, R, u)  # Gauss–Newton: J of the accepted plans
-        outside = int(((Y > self.y_max) | (Y < self.y_min)).sum())
+        outside = np.count_nonzero((Y > self.y_max) | (Y < self.y_min))
         t = torch.from_numpy
         return t(U), t(Y), t(cost), iterations, t(converged), outside
 
@@ -826,7 +838,7 @@ class _NumpySolver:
             new = self.project(U + p.u_scale * step.reshape(U.shape), u_prev)
             converged = np.abs(new - U).reshape(U.shape[0], -1).max(1) <= p.tol
             U = new
-            if converged.all():
+            if _every(converged):
                 break
         return U, self.linearise(U, jacobian=False)[0], it, converged
 
@@ -842,11 +854,11 @@ class _NumpySolver:
         At = A.transpose(0, 2, 1)
         g0 = (At @ r[..., None])[..., 0]
         H = At @ A + p.damping * self.eye
-        if (lo < -tol).all() and (hi > tol).all():  # no limit near its bound: the working set at δ = 0 is empty
+        if _every(lo < -tol) and _every(hi > tol):  # no limit near its bound: the working set at δ = 0 is empty
             state = None
         else:
             state = self._initial_working_set(lo, hi, tol, g0 @ C.T)
-        if state is None or not state.any():  # the first round from an empty working set: the model's free minimiser, if feasible
+        if state is None or not _some(state):  # the first round from an empty working set: the model's free minimiser, if feasible
             free = self._free_step(H, g0, lo, hi, rel)
             if free is not None:
                 return self.project(U + free.reshape(U.shape), u_prev) - U
@@ -862,7 +874,7 @@ class _NumpySolver:
         diag = np.arange(2 * n)
         for _ in range(rounds):
             work = state != 0
-            if work.any():
+            if _some(work):
                 multipliers, P, dp = self._working_set(work, np.where(state < 0, lo, np.where(state > 0, hi, 0.0)))
                 RP, b = R0 @ P, b0 + (R0 @ dp[..., None])[..., 0]
             else:  # no working rows (in every batch row): P = I, δ_p = 0 and no multipliers
@@ -893,7 +905,7 @@ class _NumpySolver:
             release = check & (worst > release_tol * (1.0 + np.abs(grad).max(1)))
             state = np.where((diag == drop[:, None]) & release[:, None], 0, state)
             done = done | (check & ~release)
-            if done.all():
+            if _every(done):
                 break
         return self.project(U + delta.reshape(U.shape), u_prev) - U
 
@@ -916,7 +928,7 @@ class _NumpySolver:
         state = np.where(use & (lo >= -tol) & (slope > 0), -1, 0)
         state = np.where(use & (hi <= tol) & (lo < -tol) & (slope < 0), 1, state)
         grounded = np.ones((lo.shape[0], 6), dtype=bool)
-        for j in range(n // 6 if state.any() else 0):  # (nothing to keep independent when nothing works)
+        for j in range(n // 6 if _some(state) else 0):  # (nothing to keep independent when nothing works)
             rate, box = slice(6 * j, 6 * j + 6), slice(n + 6 * j, n + 6 * j + 6)
             grounded = grounded & (state[:, rate] != 0)
             state[:, box] = np.where(grounded, 0, state[:, box])
@@ -957,7 +969,7 @@ class _NumpySolver:
         q = delta @ self.C.T
         eps = rel * (1.0 + np.abs(delta).max(1, keepdims=True))
         beyond = (q < lo) | (q > hi)  # (lo ≤ 0 ≤ hi: the room towards q's side is less than |q|)
-        return None if (beyond & (np.abs(q) > eps) & self.use).any() else delta
+        return None if _some(beyond & (np.abs(q) > eps) & self.use) else delta
 
     def gauss_newton(self, U, R, u_prev):
         p = self.problem
@@ -973,18 +985,18 @@ class _NumpySolver:
             cost0 = np.einsum("bi,bi->b", r, r)
             A = self.residual_jacobian(jac, active)
             ok = np.isfinite(A).all((1, 2)) & np.isfinite(r).all(1)
-            if not ok.all():
+            if not _every(ok):
                 A, r = np.where(ok[:, None, None], A, 0.0), np.where(ok[:, None], r, 0.0)
             delta = self.active_set_step(U, r, A, u_prev, rounds=4 * n)
             U_new, Y_new, J, stalled, step_converged = self._line_search(U, Y, delta, r, A, cost0, converged | ~ok,
                                                                          R, u_prev)
             converged = converged | step_converged
-            if stalled.any():  # no decrease: converged where the model predicts none either
+            if _some(stalled):  # no decrease: converged where the model predicts none either
                 res = r + (A @ delta.reshape(batch, n)[..., None])[..., 0]
                 converged |= stalled & (np.abs(cost0 - np.einsum("bi,bi->b", res, res)) <= p.tol * (1 + cost0))
             finished = converged | ~ok | stalled
             U, Y = U_new, Y_new
-            if finished.all():
+            if _every(finished):
                 break
         return U, Y, it, converged, J
 
@@ -1012,9 +1024,9 @@ class _NumpySolver:
             pred = cost0 - np.einsum("bi,bi->b", res, res)  # the model's decrease
             cc = self.cost(cand, Yc, R, u_prev)
             good = np.isfinite(cc) & (pred > 0) & (cost0 - cc >= 1e-4 * pred) & pending
-            if good.all():
+            if _every(good):
                 U_new, Y_new, J_new = cand, Yc, cc
-            elif good.any():
+            elif _some(good):
                 U_new, Y_new = np.where(good[:, None, None], cand, U_new), np.where(good[:, None, None], Yc, Y_new)
                 J_new = np.where(good, cc, J_new)
             small = np.abs(step).max(1) <= p.tol
@@ -1022,6 +1034,6 @@ class _NumpySolver:
                 small |= (np.abs(cand - full) <= 1e-12).all((1, 2)) & (np.abs((cost0 - cc) - pred) <= p.tol * (1 + cost0))
             step_converged |= good & small
             pending = pending & ~good
-            if not pending.any():
+            if not _some(pending):
                 break
         return U_new, Y_new, J_new, pending, step_converged

@@ -248,16 +248,37 @@ class ArrayLinearisation:
         Level k's tangent is ``direct_k + T_k ∂P/∂U``: ``direct_k`` through the planned forces,
         ``T_k = [coef_k ⊙ drive rows; affine rows]`` of ``R_k`` on the earlier levels' predictions. ``T`` is
         strictly lower block triangular, so ``(I − T) ∂P/∂U = direct`` is solved by block forward substitution.
+        The result is a :meth:`_tangent_workspace` buffer (overwritten by the next call).
         """
-        lead, hp6 = coefs.shape[:-3], 6 * self.hp
         affine, drive = self._seed_drive(seed)
+        ws = self._tangent_workspace(coefs.shape[:-3], coefs.dtype, seed.shape[-1])
         c = coefs[..., None, :]  # (..., hp, 6, 1, K)
-        dP = (affine + (c @ drive)[..., 0, :]).reshape(*lead, hp6, -1)  # the direct terms, (..., hp·6, n)
-        T = (self.earlier_affine + (c @ self.earlier_drive)[..., 0, :]).reshape(*lead, hp6, hp6)
-        for k in range(1, self.hp):
-            rows = slice(6 * k, 6 * k + 6)
-            dP[..., rows, :] += T[..., rows, : 6 * k] @ dP[..., : 6 * k, :]
-        return dP
+        np.add(affine, np.matmul(c, drive, out=ws.direct)[..., 0, :], out=ws.dP)  # the direct terms
+        np.add(self.earlier_affine, np.matmul(c, self.earlier_drive, out=ws.earlier)[..., 0, :], out=ws.T)
+        for rows, T_rows, before in ws.steps:
+            rows += T_rows @ before
+        return ws.dP.reshape(ws.dP.shape[:-3] + (6 * self.hp, -1))
+
+    def _tangent_workspace(self, lead: tuple[int, ...], dtype: np.dtype, n: int) -> SimpleNamespace:
+        """Buffers of :meth:`_tangents` for ``lead`` leading axes and ``n`` decision variables (built once per
+        shape and dtype): the products of the drive gradients with the drive rows on the planned forces
+        (``direct``) and on the earlier predictions (``earlier``), ``dP`` (..., hp, 6, n), ``T``
+        (..., hp, 6, hp·6), and per forward-substitution step the views (level k's rows of ``dP``, their
+        ``T`` on the earlier levels, the earlier levels' rows of ``dP``)."""
+        key = ("tangents", lead, dtype, n)
+        ws = self._workspaces.get(key)
+        if ws is None:
+            if len(self._workspaces) >= 8:
+                self._workspaces.clear()
+            hp, hp6 = self.hp, 6 * self.hp
+            dP, T = np.empty((*lead, hp, 6, n), dtype=dtype), np.empty((*lead, hp, 6, hp6), dtype=dtype)
+            flat_dP, flat_T = dP.reshape(*lead, hp6, n), T.reshape(*lead, hp6, hp6)
+            steps = [(flat_dP[..., 6 * k : 6 * k + 6, :], flat_T[..., 6 * k : 6 * k + 6, : 6 * k], flat_dP[..., : 6 * k, :])
+                     for k in range(1, hp)]
+            ws = self._workspaces[key] = SimpleNamespace(
+                direct=np.empty((*lead, hp, 6, 1, n), dtype=dtype), earlier=np.empty((*lead, hp, 6, 1, hp6), dtype=dtype),
+                dP=dP, T=T, steps=steps)
+        return ws
 
     def _seed_drive(self, seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``R_k`` applied to the planned forces' tangents ``seed / σ_u``: its affine rows ``(hp, 6, n)`` and
