@@ -123,6 +123,10 @@ class ArrayLinearisation:
         stack = lambda pose, force: np.concatenate([np.tile(pose, cfg.n_y), np.tile(force, cfg.n_u - 1)])  # noqa: E731
         self.hist_mean, self.hist_scale = stack(self.pose_mean, self.force_mean), stack(self.pose_scale, self.force_scale)
         self._split_rows(cfg.n_y * 6)
+        if self.kind == "drnn":  # level k's predictions from [γ_k, affine_k]: [block-diagonal w_k; I]
+            K, eye = self.K, np.eye(6, dtype=self.w_levels.dtype)
+            self.readout = np.concatenate([(self.w_levels[:, :, :, None] * eye[:, None, :]).reshape(hp, 6 * K, 6),
+                                           np.broadcast_to(eye, (hp, 6, 6))], 1)
         self._seeded: dict[int, tuple[np.ndarray, tuple]] = {}  # id(seed): (seed, its constant tangent drive)
         self._workspaces: dict[tuple, SimpleNamespace] = {}  # (lead, dtype): buffers of __call__
         self.tangent_scale = np.tile(self.pose_scale, hp)[:, None]  # ∂Ŷ/∂P, (hp·6, 1)
@@ -205,9 +209,8 @@ class ArrayLinearisation:
             if k:
                 s += earlier @ self.pred_rows[k]
             if self.kind == "drnn":  # tanh of the drive (the context term is in it, :meth:`state_terms`)
-                np.tanh(drive, out=head)  # turned into the drive gradient below, all levels at once
-                np.multiply(self.w_levels[k], head, out=ws.product)
-                np.add(affine, np.add.reduce(ws.product, -1, out=ws.readout), out=out)
+                np.tanh(drive, out=drive)  # in place: R_k Z becomes [γ_k, affine_k]
+                np.matmul(s, self.readout[k], out=out)  # affine_k + w_k γ_k
                 continue
             y, coef = self._head(drive, ctx, slice(6 * k, 6 * k + 6), grad)
             np.add(affine, y, out=out)
@@ -216,7 +219,7 @@ class ArrayLinearisation:
         Y = self.pose_mean + self.pose_scale * ws.P.reshape(*lead, self.hp, 6)
         if not grad:
             return Y, None
-        coefs = self.w_levels * (1.0 - ws.heads * ws.heads) if self.kind == "drnn" else ws.heads
+        coefs = self.w_levels * (1.0 - ws.gamma * ws.gamma) if self.kind == "drnn" else ws.heads
         return Y, self.tangent_scale * self._tangents(coefs, seed)
 
     def _workspace(self, lead: tuple[int, ...], dtype: np.dtype) -> SimpleNamespace:
@@ -237,9 +240,8 @@ class ArrayLinearisation:
             heads = np.empty((*lead, hp, 6, K), dtype=dtype)
             levels = [(rows[..., k, :], rows[..., k, :K6].reshape(*lead, 6, K), rows[..., k, K6:], P[..., : 6 * k],
                        P[..., 6 * k : 6 * k + 6], heads[..., k, :, :]) for k in range(hp)]
-            ws = self._workspaces[key] = SimpleNamespace(
-                base=base, P=P, heads=heads, levels=levels, product=np.empty((*lead, 6, K), dtype=dtype),
-                readout=np.empty((*lead, 6), dtype=dtype))
+            ws = self._workspaces[key] = SimpleNamespace(base=base, P=P, heads=heads, levels=levels,
+                                                         gamma=rows[..., :K6].reshape(*lead, hp, 6, K))
         return ws
 
     def _tangents(self, coefs: np.ndarray, seed: np.ndarray) -> np.ndarray:
