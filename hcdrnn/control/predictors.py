@@ -38,8 +38,8 @@ from torch import Tensor
 from torch.utils._pytree import tree_flatten, tree_map, tree_unflatten
 
 from hcdrnn.control.base import Measurement
-from hcdrnn.control.sensitivity import (AffineMap, ArrayLinearisation, cached, context_key, supported_member,
-                                        tensor_leaves)
+from hcdrnn.control.sensitivity import (AffineMap, ArrayLinearisation, Versions, cached, context_key, supported_member,
+                                        tensor_leaves, versions)
 from hcdrnn.errors import ConfigError
 from hcdrnn.plant.dynamics import forward_dynamics
 from hcdrnn.plant.params import StewartParams
@@ -229,13 +229,13 @@ class ArrayPredictor(_HistoryPredictor):
                      lambda: lin.context(self.pose_hist, self.force_hist, terms))
         return functools.partial(lin, ctx)
 
-    def _state_key(self) -> tuple[Any, tuple[int, ...]]:
+    def _state_key(self) -> tuple[Any, Versions]:
         """``(state, its tensors' version counters)``, a cache key of the recurrent state. Its tensors are listed
         once per state object: states are tuples of member states (tuples of tensors), never rebuilt in place."""
         state = self.state
         if self._state_leaves[0] is not state:
             self._state_leaves = (state, tensor_leaves(state))
-        return state, tuple(leaf._version for leaf in self._state_leaves[1])
+        return state, versions(self._state_leaves[1])
 
     def _array_version(self) -> tuple[int, ...]:
         """:func:`~hcdrnn.control.sensitivity.module_version` of the array (its in-place modification

@@ -45,7 +45,7 @@ from torch import Tensor, nn
 from hcdrnn.models.baselines import GRU, MLP
 from hcdrnn.models.drnn import DRNN, HCDRNN
 
-__all__ = ["AffineMap", "ArrayLinearisation", "module_version", "supported_member", "tensor_leaves"]
+__all__ = ["AffineMap", "ArrayLinearisation", "Versions", "module_version", "supported_member", "tensor_leaves", "versions"]
 
 
 def module_version(module: nn.Module) -> tuple[int, ...]:
@@ -367,7 +367,7 @@ class AffineMap:
 
 def cached(owner: Any, key: tuple, build: Callable[[], Any], slot: str = "_fast_cache") -> Any:
     """``build()`` memoised on ``owner`` under ``key``: entries match when they are the same object, or equal
-    tuples of ints (version counters). The key's objects are held, so ids stay unique."""
+    :func:`versions`. The key's objects are held, so ids stay unique."""
     hit = getattr(owner, slot, None)
     if hit is not None and len(hit[0]) == len(key) and all(map(_same_entry, hit[0], key)):
         return hit[1]
@@ -377,7 +377,16 @@ def cached(owner: Any, key: tuple, build: Callable[[], Any], slot: str = "_fast_
 
 
 def _same_entry(a: Any, b: Any) -> bool:
-    return a is b or (type(a) is tuple and type(b) is tuple and a == b)
+    return a is b or (type(a) is Versions and type(b) is Versions and a == b)
+
+
+class Versions(tuple):
+    """Version counters of tensors (:func:`versions`), a :func:`cached` key entry compared by value."""
+
+
+def versions(tensors: Any) -> Versions:
+    """The in-place modification counters of ``tensors``."""
+    return Versions(t._version for t in tensors)
 
 
 def tensor_leaves(*trees: Any) -> list[Tensor]:
@@ -393,7 +402,7 @@ def tensor_leaves(*trees: Any) -> list[Tensor]:
 
 
 def context_key(*trees: Any) -> tuple:
-    """The tensors of ``trees`` (:func:`tensor_leaves`) and the tuple of their version counters: equal keys
-    (:func:`cached`) mean the same, unmodified context."""
+    """The tensors of ``trees`` (:func:`tensor_leaves`) and their :func:`versions`: equal keys (:func:`cached`)
+    mean the same, unmodified context."""
     leaves = tensor_leaves(*trees)
-    return (*leaves, tuple(leaf._version for leaf in leaves))
+    return (*leaves, versions(leaves))
