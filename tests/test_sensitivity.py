@@ -127,3 +127,33 @@ def test_fast_and_autograd_solvers_agree_in_closed_loop(solver):
             out.append(u)
         runs.append(torch.stack(out))
     assert (runs[0] - runs[2]).abs().max() <= 1e-9 and (runs[1] - runs[2]).abs().max() <= 1e-9
+
+
+def test_fast_path_buffers_do_not_leak_between_calls_or_copies():
+    """The evaluation reuses buffers per shape and caches a tangent drive per seed: calls with other leading
+    shapes and other seeds (two problems on one predictor, in turn) give the numbers of a fresh predictor
+    (a copy taken before any call), leave the arrays returned earlier untouched, and a copy of a used
+    predictor evaluates as the original."""
+    import copy
+    import functools
+
+    pred = random_context(random_array("hcdrnn", "all", hp=4))
+    unused = copy.deepcopy(pred)
+    problems = [NMPCProblem(pred, hp=4, hu=hu) for hu in (2, 4)]
+    g = torch.Generator().manual_seed(3)
+    first = problems[0].linearise(8.0 + torch.randn(1, 2, 6, generator=g, dtype=D))
+    kept = [t.clone() for t in first]
+    for i in range(6):
+        problem = problems[i % 2]
+        lead, jacobian = ((1,), True) if i % 3 else ((3, 1), False)
+        U = 8.0 + torch.randn(*lead, problem.hu, 6, generator=g, dtype=D)
+        Y, J = problem.linearise(U, jacobian=jacobian)
+        Y_ref, J_ref = NMPCProblem(copy.deepcopy(unused), hp=4, hu=problem.hu).linearise(U, jacobian=jacobian)
+        assert torch.equal(Y, Y_ref) and (J is None) == (J_ref is None) and (J is None or torch.equal(J, J_ref))
+    assert all(torch.equal(a, b) for a, b in zip(first, kept))
+    F = problems[1].expand(8.0 + torch.randn(1, 4, 6, generator=g, dtype=D)).numpy()
+    seed = problems[1]._bounds["seed"]
+    evaluate = pred.linearisation()  # (the ArrayLinearisation bound to the context)
+    copied = functools.partial(copy.deepcopy(evaluate.func), *evaluate.args)
+    for a, b in zip(copied(F, seed), evaluate(F, seed)):
+        assert np.array_equal(a, b)

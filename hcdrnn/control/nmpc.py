@@ -994,9 +994,8 @@ class _NumpySolver:
             if _some(stalled):  # no decrease: converged where the model predicts none either
                 res = r + (A @ delta.reshape(batch, n)[..., None])[..., 0]
                 converged |= stalled & (np.abs(cost0 - np.einsum("bi,bi->b", res, res)) <= p.tol * (1 + cost0))
-            finished = converged | ~ok | stalled
             U, Y = U_new, Y_new
-            if _every(finished):
+            if it == p.iterations or _every(converged | ~ok | stalled):  # (the last iteration, or every row finished)
                 break
         return U, Y, it, converged, J
 

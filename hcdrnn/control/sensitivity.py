@@ -131,6 +131,11 @@ class ArrayLinearisation:
         self._workspaces: dict[tuple, SimpleNamespace] = {}  # (lead, dtype): buffers of __call__
         self.tangent_scale = np.tile(self.pose_scale, hp)[:, None]  # ∂Ŷ/∂P, (hp·6, 1)
 
+    def __getstate__(self) -> dict[str, Any]:
+        """The state for copies and pickles, without the evaluation buffers (their views of one another would
+        not survive) and the seed cache (keyed by ``id``)."""
+        return {**self.__dict__, "_workspaces": {}, "_seeded": {}}
+
     def _split_rows(self, ny6: int) -> None:
         """Split every ``R_k`` by the parts of ``Z``: measured history (fixed within a solve), planned
         forces (fixed within a call) and earlier levels' predictions (the only part the recursion fills)."""
