@@ -73,7 +73,9 @@ class ArrayLinearisation:
     """Forward-sensitivity evaluation of the first ``hp`` levels of a :class:`~hcdrnn.models.PredictorArray`.
 
     Built once per array (``rebuild`` when its weights changed); :meth:`context` turns a predictor
-    context into NumPy constants, :meth:`__call__` evaluates ``Ŷ`` and optionally ``∂Ŷ/∂U``.
+    context into NumPy constants, :meth:`__call__` evaluates ``Ŷ`` and optionally ``∂Ŷ/∂U``. The
+    evaluation works in buffers kept per shape (:meth:`_workspace`, :meth:`_tangent_workspace`), so one
+    instance serves one thread; copies and pickles leave them behind.
     """
 
     def __init__(self, array: nn.Module, hp: int) -> None:
