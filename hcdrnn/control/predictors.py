@@ -231,7 +231,8 @@ class ArrayPredictor(_HistoryPredictor):
 
     def _state_key(self) -> tuple[Any, Versions]:
         """``(state, its tensors' version counters)``, a cache key of the recurrent state. Its tensors are listed
-        once per state object: states are tuples of member states (tuples of tensors), never rebuilt in place."""
+        once per state object: a state is a tuple of member states (tuples of tensors), so it keeps its tensors,
+        and their in-place changes show in the counters."""
         state = self.state
         if self._state_leaves[0] is not state:
             self._state_leaves = (state, tensor_leaves(state))

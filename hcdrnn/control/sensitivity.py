@@ -130,7 +130,7 @@ class ArrayLinearisation:
             self.readout = np.concatenate([(self.w_levels[:, :, :, None] * eye[:, None, :]).reshape(hp, 6 * K, 6),
                                            np.broadcast_to(eye, (hp, 6, 6))], 1)
         self._seeded: dict[int, tuple[np.ndarray, tuple]] = {}  # id(seed): (seed, its constant tangent drive)
-        self._workspaces: dict[tuple, SimpleNamespace] = {}  # (lead, dtype): buffers of __call__
+        self._workspaces: dict[tuple, SimpleNamespace] = {}  # buffers of __call__ and _tangents, per shape
         self.tangent_scale = np.tile(self.pose_scale, hp)[:, None]  # ∂Ŷ/∂P, (hp·6, 1)
 
     def __getstate__(self) -> dict[str, Any]:
@@ -232,9 +232,10 @@ class ArrayLinearisation:
     def _workspace(self, lead: tuple[int, ...], dtype: np.dtype) -> SimpleNamespace:
         """Buffers of one evaluation for forces of leading shape ``lead`` (built once per shape and dtype):
         ``base`` every level's ``R_k Z`` (..., hp·(6K + 6)), ``P`` the normalised predictions (..., hp·6),
-        ``heads`` the tanh of the drives (DRNN) or the heads' drive gradients (..., hp, 6, K), and per level
-        the views (``R_k Z``, its drive (..., 6, K), its affine part, the earlier predictions, this level's
-        predictions, its ``heads``). Evaluations write into them, so one instance serves one thread."""
+        ``heads`` the MLP's or GRU's drive gradients (..., hp, 6, K), ``gamma`` the drives' part of ``base``
+        (..., hp, 6, K), a DRNN's tanh once evaluated, and per level the views (``R_k Z``, its drive
+        (..., 6, K), its affine part, the earlier predictions, this level's predictions, its ``heads``).
+        Evaluations write into them, so one instance serves one thread."""
         key = (lead, dtype)
         ws = self._workspaces.get(key)
         if ws is None:
