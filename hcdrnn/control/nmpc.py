@@ -729,7 +729,8 @@ class _NumpySolver:
 
     def project(self, U: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """:meth:`NMPCProblem.project` of ``U (..., B, H_u, 6)``."""
-        if not self.any_held:  # the box clip is the answer when it meets the rate limits (then each row's interval holds it)
+        # the box clip is the answer when it meets the rate limits (then each row's interval holds it)
+        if not self.any_held:
             boxed = np.minimum(np.maximum(U, self.u_min), self.u_max)
             if self._within_rates(boxed, u_prev):  # (a NaN fails the test)
                 if U.shape[:-2] == u_prev.shape[:-1]:
@@ -765,7 +766,8 @@ class _NumpySolver:
         p = self.problem
         lead, hp6, n = Y.shape[:-2], Y.shape[-2] * 6, U.shape[-2] * 6
         r = np.empty((*lead, 2 * hp6 + n), dtype=np.result_type(U, Y, R, u_prev))
-        e, du, w = r[..., :hp6].reshape(Y.shape), r[..., hp6 : hp6 + n].reshape(U.shape), r[..., hp6 + n :].reshape(Y.shape)
+        e, du = r[..., :hp6].reshape(Y.shape), r[..., hp6 : hp6 + n].reshape(U.shape)
+        w = r[..., hp6 + n :].reshape(Y.shape)
         np.subtract(R, Y, out=e)
         e /= p.y_scale
         e *= math.sqrt(p.rho1)
@@ -858,7 +860,7 @@ class _NumpySolver:
             state = None
         else:
             state = self._initial_working_set(lo, hi, tol, g0 @ C.T)
-        if state is None or not _some(state):  # the first round from an empty working set: the model's free minimiser, if feasible
+        if state is None or not _some(state):  # the first round from an empty working set: the free minimiser, if feasible
             free = self._free_step(H, g0, lo, hi, rel)
             if free is not None:
                 return self.project(U + free.reshape(U.shape), u_prev) - U
@@ -1030,7 +1032,8 @@ class _NumpySolver:
                 J_new = np.where(good, cc, J_new)
             small = np.abs(step).max(1) <= p.tol
             if alpha == 1.0:  # or the model's own step, its decrease as predicted
-                small |= (np.abs(cand - full) <= 1e-12).all((1, 2)) & (np.abs((cost0 - cc) - pred) <= p.tol * (1 + cost0))
+                exact = (np.abs(cand - full) <= 1e-12).all((1, 2))
+                small |= exact & (np.abs((cost0 - cc) - pred) <= p.tol * (1 + cost0))
             step_converged |= good & small
             pending = pending & ~good
             if not _some(pending):

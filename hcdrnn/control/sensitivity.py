@@ -45,7 +45,8 @@ from torch import Tensor, nn
 from hcdrnn.models.baselines import GRU, MLP
 from hcdrnn.models.drnn import DRNN, HCDRNN
 
-__all__ = ["AffineMap", "ArrayLinearisation", "Versions", "module_version", "supported_member", "tensor_leaves", "versions"]
+__all__ = ["AffineMap", "ArrayLinearisation", "Versions", "module_version", "supported_member", "tensor_leaves",
+           "versions"]
 
 
 def module_version(module: nn.Module) -> tuple[int, ...]:
@@ -123,7 +124,8 @@ class ArrayLinearisation:
         self.pose_mean, self.pose_scale = _np(array.pose_mean), _np(array.pose_scale)
         self.force_mean, self.force_scale = _np(array.force_mean), _np(array.force_scale)
         stack = lambda pose, force: np.concatenate([np.tile(pose, cfg.n_y), np.tile(force, cfg.n_u - 1)])  # noqa: E731
-        self.hist_mean, self.hist_scale = stack(self.pose_mean, self.force_mean), stack(self.pose_scale, self.force_scale)
+        self.hist_mean = stack(self.pose_mean, self.force_mean)  # of the history [y(t−n_y+1) … y(t); u(…) … u(t−1)]
+        self.hist_scale = stack(self.pose_scale, self.force_scale)
         self._split_rows(cfg.n_y * 6)
         if self.kind == "drnn":  # level k's predictions from [γ_k, affine_k]: [block-diagonal w_k; I]
             K, eye = self.K, np.eye(6, dtype=self.w_levels.dtype)
@@ -283,11 +285,11 @@ class ArrayLinearisation:
             hp, hp6 = self.hp, 6 * self.hp
             dP, T = np.empty((*lead, hp, 6, n), dtype=dtype), np.empty((*lead, hp, 6, hp6), dtype=dtype)
             flat_dP, flat_T = dP.reshape(*lead, hp6, n), T.reshape(*lead, hp6, hp6)
-            steps = [(flat_dP[..., 6 * k : 6 * k + 6, :], flat_T[..., 6 * k : 6 * k + 6, : 6 * k], flat_dP[..., : 6 * k, :])
-                     for k in range(1, hp)]
+            steps = [(flat_dP[..., 6 * k : 6 * k + 6, :], flat_T[..., 6 * k : 6 * k + 6, : 6 * k],
+                      flat_dP[..., : 6 * k, :]) for k in range(1, hp)]
             ws = self._workspaces[key] = SimpleNamespace(
-                direct=np.empty((*lead, hp, 6, 1, n), dtype=dtype), earlier=np.empty((*lead, hp, 6, 1, hp6), dtype=dtype),
-                dP=dP, T=T, steps=steps)
+                direct=np.empty((*lead, hp, 6, 1, n), dtype=dtype), dP=dP,
+                earlier=np.empty((*lead, hp, 6, 1, hp6), dtype=dtype), T=T, steps=steps)
         return ws
 
     def _seed_drive(self, seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
