@@ -35,6 +35,7 @@ correct. Leading axes of ``forces`` broadcast against the context's batch, as fo
 from __future__ import annotations
 
 from collections.abc import Callable
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -44,7 +45,8 @@ from torch import Tensor, nn
 from hcdrnn.models.baselines import GRU, MLP
 from hcdrnn.models.drnn import DRNN, HCDRNN
 
-__all__ = ["AffineMap", "ArrayLinearisation", "module_version", "supported_member"]
+__all__ = ["AffineMap", "ArrayLinearisation", "Versions", "module_version", "supported_member", "tensor_leaves",
+           "versions"]
 
 
 def module_version(module: nn.Module) -> tuple[int, ...]:
@@ -58,7 +60,10 @@ def supported_member(member: nn.Module) -> bool:
 
 
 def _np(x: Tensor) -> np.ndarray:
-    return x.detach().cpu().numpy()
+    """``x.detach().cpu().numpy()`` without the steps that change nothing (each one a torch dispatch)."""
+    if x.requires_grad:
+        x = x.detach()
+    return (x if x.device.type == "cpu" else x.cpu()).numpy()
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
@@ -69,7 +74,9 @@ class ArrayLinearisation:
     """Forward-sensitivity evaluation of the first ``hp`` levels of a :class:`~hcdrnn.models.PredictorArray`.
 
     Built once per array (``rebuild`` when its weights changed); :meth:`context` turns a predictor
-    context into NumPy constants, :meth:`__call__` evaluates ``Ŷ`` and optionally ``∂Ŷ/∂U``.
+    context into NumPy constants, :meth:`__call__` evaluates ``Ŷ`` and optionally ``∂Ŷ/∂U``. The
+    evaluation works in buffers kept per shape (:meth:`_workspace`, :meth:`_tangent_workspace`), so one
+    instance serves one thread; copies and pickles leave them behind.
     """
 
     def __init__(self, array: nn.Module, hp: int) -> None:
@@ -116,8 +123,22 @@ class ArrayLinearisation:
             self.b_hh = None if member.b_hh is None else p["b_hh"]
         self.pose_mean, self.pose_scale = _np(array.pose_mean), _np(array.pose_scale)
         self.force_mean, self.force_scale = _np(array.force_mean), _np(array.force_scale)
+        stack = lambda pose, force: np.concatenate([np.tile(pose, cfg.n_y), np.tile(force, cfg.n_u - 1)])  # noqa: E731
+        self.hist_mean = stack(self.pose_mean, self.force_mean)  # of the history [y(t−n_y+1) … y(t); u(…) … u(t−1)]
+        self.hist_scale = stack(self.pose_scale, self.force_scale)
         self._split_rows(cfg.n_y * 6)
-        self._seeded: tuple[np.ndarray, tuple] | None = None  # (seed, its constant tangent drive)
+        if self.kind == "drnn":  # level k's predictions from [γ_k, affine_k]: [block-diagonal w_k; I]
+            K, eye = self.K, np.eye(6, dtype=self.w_levels.dtype)
+            self.readout = np.concatenate([(self.w_levels[:, :, :, None] * eye[:, None, :]).reshape(hp, 6 * K, 6),
+                                           np.broadcast_to(eye, (hp, 6, 6))], 1)
+        self._seeded: dict[int, tuple[np.ndarray, tuple]] = {}  # id(seed): (seed, its constant tangent drive)
+        self._workspaces: dict[tuple, SimpleNamespace] = {}  # buffers of __call__ and _tangents, per shape
+        self.tangent_scale = np.tile(self.pose_scale, hp)[:, None]  # ∂Ŷ/∂P, (hp·6, 1)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The state for copies and pickles, without the evaluation buffers (their views of one another would
+        not survive) and the seed cache (keyed by ``id``)."""
+        return {**self.__dict__, "_workspaces": {}, "_seeded": {}}
 
     def _split_rows(self, ny6: int) -> None:
         """Split every ``R_k`` by the parts of ``Z``: measured history (fixed within a solve), planned
@@ -171,9 +192,9 @@ class ArrayLinearisation:
         """NumPy constants of one solve: the history and bias part of every level's ``R_k Z`` (with the
         state's drive offset of :meth:`state_terms` ``terms``) and the other state terms."""
         ph, fh = _np(pose_hist), _np(force_hist)
-        y = (ph[..., ph.shape[-2] - self.n_y :, :] - self.pose_mean) / self.pose_scale  # (B, n_y, 6)
-        u = (fh[..., fh.shape[-2] - (self.n_u - 1) :, :] - self.force_mean) / self.force_scale
-        hist = np.concatenate([y.reshape(*y.shape[:-2], -1), u.reshape(*u.shape[:-2], -1)], -1)
+        y = ph[..., ph.shape[-2] - self.n_y :, :].reshape(*ph.shape[:-2], -1)  # (B, n_y·6)
+        u = fh[..., fh.shape[-2] - (self.n_u - 1) :, :].reshape(*fh.shape[:-2], -1)
+        hist = (np.concatenate([y, u], -1) - self.hist_mean) / self.hist_scale  # normalised
         base = hist @ self.hist_rows + self.hist_bias  # (B, hp·(6K + 6))
         out = {key: value for key, value in terms.items() if key != "offset"}
         out["base"] = base + terms["offset"] if "offset" in terms else base
@@ -184,35 +205,54 @@ class ArrayLinearisation:
                  seed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """``Ŷ (..., B, hp, 6)`` and, given ``seed = ∂F/∂U`` (hp·6, n), ``∂Ŷ/∂U (..., B, hp·6, n)``.
 
-        ``forces`` ``F = [u(t) … u(t+hp−1)]`` ``(..., B, hp, 6)``; the context's batch is ``B``.
+        ``forces`` ``F = [u(t) … u(t+hp−1)]`` ``(..., B, hp, 6)``; the context's batch is ``B``. The levels
+        are evaluated in place in :meth:`_workspace` buffers (the returned arrays are new).
         """
         lead = forces.shape[:-2]
         fut = ((forces - self.force_mean) / self.force_scale).reshape(*lead, -1)
-        K6 = 6 * self.K
-        base = (ctx["base"] + fut @ self.fut_rows).reshape(*lead, self.hp, K6 + 6)  # R_k Z without predictions
-        P = np.empty((*lead, 6 * self.hp), dtype=base.dtype)  # the levels' normalised predictions
+        ws = self._workspace(lead, np.result_type(ctx["base"], fut))
+        np.matmul(fut, self.fut_rows, out=ws.base)
+        ws.base += ctx["base"]  # R_k Z of every level without the predictions
         grad = seed is not None
-        coefs = np.empty((*lead, self.hp, 6, self.K), dtype=base.dtype) if grad else None
-        for k in range(self.hp):
-            g = slice(6 * k, 6 * k + 6)
-            s = base[..., k, :] if k == 0 else base[..., k, :] + P[..., : 6 * k] @ self.pred_rows[k]
-            drive = s[..., :K6].reshape(*lead, 6, self.K)
+        for k, (s, drive, affine, earlier, out, head) in enumerate(ws.levels):
+            if k:
+                s += earlier @ self.pred_rows[k]
             if self.kind == "drnn":  # tanh of the drive (the context term is in it, :meth:`state_terms`)
-                gamma = np.tanh(drive)
-                P[..., g] = s[..., K6:] + (self.w_levels[k] * gamma).sum(-1)
-                if grad:
-                    coefs[..., k, :, :] = gamma  # turned into the drive gradient below, all levels at once
+                np.tanh(drive, out=drive)  # in place: R_k Z becomes [γ_k, affine_k]
+                np.matmul(s, self.readout[k], out=out)  # affine_k + w_k γ_k
                 continue
-            y, coef = self._head(drive, ctx, g, grad)
-            P[..., g] = s[..., K6:] + y
+            y, coef = self._head(drive, ctx, slice(6 * k, 6 * k + 6), grad)
+            np.add(affine, y, out=out)
             if grad:
-                coefs[..., k, :, :] = coef
-        if grad and self.kind == "drnn":
-            coefs = self.w_levels * (1.0 - coefs * coefs)
-        Y = self.pose_mean + self.pose_scale * P.reshape(*lead, self.hp, 6)
-        if coefs is None:
+                head[...] = coef
+        Y = self.pose_mean + self.pose_scale * ws.P.reshape(*lead, self.hp, 6)
+        if not grad:
             return Y, None
-        return Y, np.tile(self.pose_scale, self.hp)[:, None] * self._tangents(coefs, seed)
+        coefs = self.w_levels * (1.0 - ws.gamma * ws.gamma) if self.kind == "drnn" else ws.heads
+        return Y, self.tangent_scale * self._tangents(coefs, seed)
+
+    def _workspace(self, lead: tuple[int, ...], dtype: np.dtype) -> SimpleNamespace:
+        """Buffers of one evaluation for forces of leading shape ``lead`` (built once per shape and dtype):
+        ``base`` every level's ``R_k Z`` (..., hp·(6K + 6)), ``P`` the normalised predictions (..., hp·6),
+        ``heads`` the MLP's or GRU's drive gradients (..., hp, 6, K), ``gamma`` the drives' part of ``base``
+        (..., hp, 6, K), a DRNN's tanh once evaluated, and per level the views (``R_k Z``, its drive
+        (..., 6, K), its affine part, the earlier predictions, this level's predictions, its ``heads``).
+        Evaluations write into them, so one instance serves one thread."""
+        key = (lead, dtype)
+        ws = self._workspaces.get(key)
+        if ws is None:
+            if len(self._workspaces) >= 8:
+                self._workspaces.clear()
+            hp, K, K6 = self.hp, self.K, 6 * self.K
+            base = np.empty((*lead, hp * (K6 + 6)), dtype=dtype)
+            rows = base.reshape(*lead, hp, K6 + 6)
+            P = np.empty((*lead, 6 * hp), dtype=dtype)
+            heads = np.empty((*lead, hp, 6, K), dtype=dtype)
+            levels = [(rows[..., k, :], rows[..., k, :K6].reshape(*lead, 6, K), rows[..., k, K6:], P[..., : 6 * k],
+                       P[..., 6 * k : 6 * k + 6], heads[..., k, :, :]) for k in range(hp)]
+            ws = self._workspaces[key] = SimpleNamespace(base=base, P=P, heads=heads, levels=levels,
+                                                         gamma=rows[..., :K6].reshape(*lead, hp, 6, K))
+        return ws
 
     def _tangents(self, coefs: np.ndarray, seed: np.ndarray) -> np.ndarray:
         """``∂P/∂U (..., hp·6, n)`` of the normalised predictions from the levels' drive gradients ``coefs``.
@@ -220,25 +260,49 @@ class ArrayLinearisation:
         Level k's tangent is ``direct_k + T_k ∂P/∂U``: ``direct_k`` through the planned forces,
         ``T_k = [coef_k ⊙ drive rows; affine rows]`` of ``R_k`` on the earlier levels' predictions. ``T`` is
         strictly lower block triangular, so ``(I − T) ∂P/∂U = direct`` is solved by block forward substitution.
+        The result is a :meth:`_tangent_workspace` buffer (overwritten by the next call).
         """
-        lead, hp6 = coefs.shape[:-3], 6 * self.hp
         affine, drive = self._seed_drive(seed)
+        ws = self._tangent_workspace(coefs.shape[:-3], coefs.dtype, seed.shape[-1])
         c = coefs[..., None, :]  # (..., hp, 6, 1, K)
-        dP = (affine + (c @ drive)[..., 0, :]).reshape(*lead, hp6, -1)  # the direct terms, (..., hp·6, n)
-        T = (self.earlier_affine + (c @ self.earlier_drive)[..., 0, :]).reshape(*lead, hp6, hp6)
-        for k in range(1, self.hp):
-            rows = slice(6 * k, 6 * k + 6)
-            dP[..., rows, :] += T[..., rows, : 6 * k] @ dP[..., : 6 * k, :]
-        return dP
+        np.add(affine, np.matmul(c, drive, out=ws.direct)[..., 0, :], out=ws.dP)  # the direct terms
+        np.add(self.earlier_affine, np.matmul(c, self.earlier_drive, out=ws.earlier)[..., 0, :], out=ws.T)
+        for rows, T_rows, before in ws.steps:
+            rows += T_rows @ before
+        return ws.dP.reshape(ws.dP.shape[:-3] + (6 * self.hp, -1))
+
+    def _tangent_workspace(self, lead: tuple[int, ...], dtype: np.dtype, n: int) -> SimpleNamespace:
+        """Buffers of :meth:`_tangents` for ``lead`` leading axes and ``n`` decision variables (built once per
+        shape and dtype): the products of the drive gradients with the drive rows on the planned forces
+        (``direct``) and on the earlier predictions (``earlier``), ``dP`` (..., hp, 6, n), ``T``
+        (..., hp, 6, hp·6), and per forward-substitution step the views (level k's rows of ``dP``, their
+        ``T`` on the earlier levels, the earlier levels' rows of ``dP``)."""
+        key = ("tangents", lead, dtype, n)
+        ws = self._workspaces.get(key)
+        if ws is None:
+            if len(self._workspaces) >= 8:
+                self._workspaces.clear()
+            hp, hp6 = self.hp, 6 * self.hp
+            dP, T = np.empty((*lead, hp, 6, n), dtype=dtype), np.empty((*lead, hp, 6, hp6), dtype=dtype)
+            flat_dP, flat_T = dP.reshape(*lead, hp6, n), T.reshape(*lead, hp6, hp6)
+            steps = [(flat_dP[..., 6 * k : 6 * k + 6, :], flat_T[..., 6 * k : 6 * k + 6, : 6 * k],
+                      flat_dP[..., : 6 * k, :]) for k in range(1, hp)]
+            ws = self._workspaces[key] = SimpleNamespace(
+                direct=np.empty((*lead, hp, 6, 1, n), dtype=dtype), dP=dP,
+                earlier=np.empty((*lead, hp, 6, 1, hp6), dtype=dtype), T=T, steps=steps)
+        return ws
 
     def _seed_drive(self, seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``R_k`` applied to the planned forces' tangents ``seed / σ_u``: its affine rows ``(hp, 6, n)`` and
-        drive rows ``(hp, 6, K, n)`` (constant for one seed; cached)."""
-        if self._seeded is None or self._seeded[0] is not seed:
+        drive rows ``(hp, 6, K, n)`` (constant for one seed; cached for the last few seeds seen)."""
+        hit = self._seeded.get(id(seed))
+        if hit is None or hit[0] is not seed:
             rows = (self.fut_rows.T @ (seed / np.tile(self.force_scale, self.hp)[:, None])).reshape(self.hp, -1, seed.shape[-1])
             K6 = 6 * self.K
-            self._seeded = (seed, (rows[:, K6:], rows[:, :K6].reshape(self.hp, 6, self.K, -1)))
-        return self._seeded[1]
+            if len(self._seeded) >= 8:
+                self._seeded.clear()
+            hit = self._seeded[id(seed)] = (seed, (rows[:, K6:], rows[:, :K6].reshape(self.hp, 6, self.K, -1)))
+        return hit[1]
 
     def _head(self, drive: np.ndarray, ctx: dict[str, np.ndarray], g: slice,
               grad: bool) -> tuple[np.ndarray, np.ndarray | None]:
@@ -312,19 +376,31 @@ class AffineMap:
 
 
 def cached(owner: Any, key: tuple, build: Callable[[], Any], slot: str = "_fast_cache") -> Any:
-    """``build()`` memoised on ``owner`` under ``key`` (the key's objects are held, so ids stay unique)."""
+    """``build()`` memoised on ``owner`` under ``key``: entries match when they are the same object, or equal
+    :func:`versions`. The key's objects are held, so ids stay unique."""
     hit = getattr(owner, slot, None)
-    same = lambda a, b: a is b or (type(a) is int and type(b) is int and a == b)  # noqa: E731
-    if hit is not None and len(hit[0]) == len(key) and all(same(a, b) for a, b in zip(hit[0], key)):
+    if hit is not None and len(hit[0]) == len(key) and all(map(_same_entry, hit[0], key)):
         return hit[1]
     value = build()
     setattr(owner, slot, (key, value))
     return value
 
 
-def context_key(*trees: Any) -> tuple:
-    """The tensors of ``trees`` (tensors and nested tuples of them) and their version counters: equal keys
-    mean the same, unmodified context."""
+def _same_entry(a: Any, b: Any) -> bool:
+    return a is b or (type(a) is Versions and type(b) is Versions and a == b)
+
+
+class Versions(tuple):
+    """Version counters of tensors (:func:`versions`), a :func:`cached` key entry compared by value."""
+
+
+def versions(tensors: Any) -> Versions:
+    """The in-place modification counters of ``tensors``."""
+    return Versions(t._version for t in tensors)
+
+
+def tensor_leaves(*trees: Any) -> list[Tensor]:
+    """The tensors of ``trees`` (tensors and nested tuples of them)."""
     leaves, todo = [], list(trees)
     while todo:
         x = todo.pop()
@@ -332,4 +408,11 @@ def context_key(*trees: Any) -> tuple:
             leaves.append(x)
         else:
             todo.extend(x)
-    return (*leaves, *(leaf._version for leaf in leaves))
+    return leaves
+
+
+def context_key(*trees: Any) -> tuple:
+    """The tensors of ``trees`` (:func:`tensor_leaves`) and their :func:`versions`: equal keys (:func:`cached`)
+    mean the same, unmodified context."""
+    leaves = tensor_leaves(*trees)
+    return (*leaves, versions(leaves))
