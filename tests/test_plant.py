@@ -289,6 +289,42 @@ def test_rk4_with_the_initial_acceleration_given_is_bit_identical(plant):
         assert all(torch.equal(a, b) for a, b in zip(plain, reused))
 
 
+def _rk4_reference(q, qd, forces, dt, plant, substeps, disturbance, stages):
+    """RK4 on (..., 6) tensors through the public forward dynamics, the formula as written."""
+    h = dt / substeps
+    f = lambda q_, qd_: (stages.append((q_, qd_)), forward_dynamics(q_, qd_, forces, plant, disturbance))[1]  # noqa: E731
+    for _ in range(substeps):
+        k1q, k1v = qd, f(q, qd)
+        k2q, k2v = qd + 0.5 * h * k1v, f(q + 0.5 * h * k1q, qd + 0.5 * h * k1v)
+        k3q, k3v = qd + 0.5 * h * k2v, f(q + 0.5 * h * k2q, qd + 0.5 * h * k2v)
+        k4q, k4v = qd + h * k3v, f(q + h * k3q, qd + h * k3v)
+        q = q + (h / 6.0) * (k1q + 2 * k2q + 2 * k3q + k4q)
+        qd = qd + (h / 6.0) * (k1v + 2 * k2v + 2 * k3v + k4v)
+    return q, qd
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("numpy_path", [True, False])
+def test_rk4_on_rows_equals_the_formula_to_the_bit(plant, monkeypatch, numpy_path, dtype):
+    """The row-wise RK4 step gives the bits of the formula on (..., 6) tensors, with broadcasting
+    forces, a disturbance, a PlantBatch and the recorded stages."""
+    from hcdrnn.plant.params import PlantBatch
+
+    if not numpy_path:
+        _torch_only(monkeypatch)
+    q, qd, qdd = (x.to(dtype) for x in random_states(5, seed=11))
+    forces = (100 * qdd).expand(3, 5, 6) + torch.arange(3, dtype=dtype)[:, None, None]
+    dist = 0.1 * qd
+    same = lambda a, b: a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b)  # noqa: E731
+    for p in (plant, PlantBatch(plant, 21.0 + torch.rand(15, dtype=DT), None)):
+        for substeps in (1, 2):
+            got_stages, want_stages = [], []
+            got = rk4_step(q, qd, forces, 0.01, p, substeps=substeps, disturbance=dist, stages=got_stages)
+            want = _rk4_reference(q, qd, forces, 0.01, p, substeps, dist, want_stages)
+            assert all(same(a, b) for a, b in zip(got, want))
+            assert all(same(a, b.expand_as(a)) for g, w in zip(got_stages, want_stages) for a, b in zip(g, w))
+
+
 def test_first_failed_step_is_the_first_step_check_state_rejects(plant):
     q0 = torch.tensor(HOME_POSE, dtype=DT)[None]
     pushes = torch.full((1, 60, 6), 16.0, dtype=DT)  # the platform flies off

@@ -228,16 +228,20 @@ def forward_dynamics(
     """
     total = forces if disturbance is None else forces + disturbance
     shape = broadcast_shapes(q.shape, qd.shape, total.shape)[:-1]
-    qr, qdr, load, pt = _backend_inputs(params, *(_rows(x.expand(*shape, 6)) for x in (q, qd, total)))
-    xp = ops_of(qr)
-    geo = _geometry(qr, pt)
+    rows = _backend_inputs(params, *(_rows(x.expand(*shape, 6)) for x in (q, qd, total)))
+    return _unrows(torch.as_tensor(_forward_rows(*rows)), shape).contiguous()
+
+
+def _forward_rows(q, qd, load, pt: PlantTensors):
+    """Pose acceleration (6, B) of batch-last poses, rates and leg loads (6, B), in their namespace."""
+    xp = ops_of(q)
+    geo = _geometry(q, pt)
     jcols = _jacobian_cols(geo)
     # With p̈ = 0 and η̈ = 0 (so α = Ė η̇): M_x [p̈; α − Ė η̇] = J_xᵀ (F + d) − w0.
-    w0 = _wrench(geo, pt, *_platform_motion(geo, qdr))  # (6, B)
+    w0 = _wrench(geo, pt, *_platform_motion(geo, qd))  # (6, B)
     rhs = _contract(jcols, load[None], 1) - w0
     acc = xp.solve(_task_mass_matrix(geo, pt, jcols), rhs.T)
-    out = xp.cat((acc[:, :3], _euler_accel_rows(geo, acc[:, 3:].T).T), -1)
-    return torch.as_tensor(out).reshape(*shape, 6)
+    return xp.cat((acc[:, :3].T, _euler_accel_rows(geo, acc[:, 3:].T)))
 
 
 def mass_matrix(q: torch.Tensor, params: StewartParams) -> torch.Tensor:

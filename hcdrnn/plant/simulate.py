@@ -7,9 +7,10 @@ from dataclasses import dataclass
 import torch
 
 from hcdrnn.errors import ConfigError, SimulationError
-from hcdrnn.plant.dynamics import forward_dynamics
-from hcdrnn.plant.kinematics import check_legs, inverse_kinematics
+from hcdrnn.plant.dynamics import _backend_inputs, _forward_rows
+from hcdrnn.plant.kinematics import _rows, _unrows, check_legs, inverse_kinematics
 from hcdrnn.plant.params import PlantBatch, StewartParams
+from hcdrnn.shapes import broadcast_shapes
 
 
 def rk4_step(
@@ -30,22 +31,30 @@ def rk4_step(
     by the caller: the first stage reuses it instead of evaluating it again (the same numbers).
     ``stages``, if given, gets the ``(q, q̇)`` of each of the ``4·substeps`` stages appended in order
     (the points where the dynamics is evaluated, for sensitivities along the step).
+
+    The step runs on batch-last rows (6, B), on NumPy views where the dynamics would (the same bits:
+    the stages combine elementwise).
     """
+    total = forces if disturbance is None else forces + disturbance
+    shape = broadcast_shapes(q.shape, qd.shape, total.shape)[:-1]
+    given = (q, qd, total) if accel is None else (q, qd, total, accel)
+    q, qd, load, *first, pt = _backend_inputs(params, *(_rows(x.expand(*shape, 6)) for x in given))
+    unrows = lambda x: _unrows(torch.as_tensor(x), shape).contiguous()  # noqa: E731
     h = dt / substeps
 
     def f(q_, qd_, known=None):
         if stages is not None:
-            stages.append((q_, qd_))
-        return qd_, forward_dynamics(q_, qd_, forces, params, disturbance) if known is None else known
+            stages.append((unrows(q_), unrows(qd_)))
+        return qd_, _forward_rows(q_, qd_, load, pt) if known is None else known
 
     for i in range(substeps):
-        k1q, k1v = f(q, qd, accel if i == 0 else None)
+        k1q, k1v = f(q, qd, first[0] if i == 0 and first else None)
         k2q, k2v = f(q + 0.5 * h * k1q, qd + 0.5 * h * k1v)
         k3q, k3v = f(q + 0.5 * h * k2q, qd + 0.5 * h * k2v)
         k4q, k4v = f(q + h * k3q, qd + h * k3v)
         q = q + (h / 6.0) * (k1q + 2 * k2q + 2 * k3q + k4q)
         qd = qd + (h / 6.0) * (k1v + 2 * k2v + 2 * k3v + k4v)
-    return q, qd
+    return unrows(q), unrows(qd)
 
 
 @dataclass
