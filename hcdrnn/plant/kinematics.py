@@ -59,17 +59,20 @@ def euler_rate_matrix(euler: torch.Tensor) -> torch.Tensor:
 # which adds in the order of ``sum(0)`` of each (6, B) component.
 
 
-# Up to this batch, ``_cross`` rolls whole operands (7 torch calls, for dispatch-bound batches); above
+# Up to this batch, ``_cross`` gathers whole operands (4 array calls, for dispatch-bound batches); above
 # it, it works per component (12 calls, but fewer passes over memory).
-_ROLLED_CROSS_MAX_BATCH = 512
+_GATHERED_CROSS_MAX_BATCH = 512
+# Component i of u × v is u_{i+1} v_{i+2} − u_{i+2} v_{i+1} (indices mod 3): the factors of both
+# products of all three components, gathered along the first dimension.
+_CROSS_U, _CROSS_V = (1, 2, 0, 2, 0, 1), (2, 0, 1, 1, 2, 0)
 
 
 def _cross(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``u × v`` of (3, ...) vector fields (broadcasting)."""
     xp = ops_of(u)
-    if max(u.shape[-1], v.shape[-1]) <= _ROLLED_CROSS_MAX_BATCH:
-        # Component i is u_{i+1} v_{i+2} − u_{i+2} v_{i+1} (indices mod 3): the formula, rolled.
-        return xp.roll(u, -1, 0) * xp.roll(v, 1, 0) - xp.roll(u, 1, 0) * xp.roll(v, -1, 0)
+    if max(u.shape[-1], v.shape[-1]) <= _GATHERED_CROSS_MAX_BATCH:
+        products = xp.take(u, _CROSS_U) * xp.take(v, _CROSS_V)
+        return products[:3] - products[3:]
     u0, u1, u2 = xp.unbind(u, 0)
     v0, v1, v2 = xp.unbind(v, 0)
     return xp.stack((u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0))

@@ -31,7 +31,6 @@ class _TorchOps:
     cat = staticmethod(torch.cat)
     stack = staticmethod(torch.stack)
     unbind = staticmethod(torch.unbind)
-    roll = staticmethod(torch.roll)
     sqrt = staticmethod(torch.sqrt)
     cos = staticmethod(torch.cos)
     sin = staticmethod(torch.sin)
@@ -47,6 +46,19 @@ class _TorchOps:
     @staticmethod
     def permute(x: torch.Tensor, *dims: int) -> torch.Tensor:
         return x.permute(*dims)
+
+    _indices: dict = {}
+
+    @classmethod
+    def take(cls, x: torch.Tensor, index: tuple[int, ...]) -> torch.Tensor:
+        """The entries ``index`` of the first dimension (index tensors cached per device, outside
+        ``torch.compile``, which traces the indexing)."""
+        key = (index, x.device)
+        if key not in cls._indices:
+            if torch.compiler.is_compiling():
+                return x[list(index)]
+            cls._indices[key] = torch.tensor(index, device=x.device)
+        return x.index_select(0, cls._indices[key])
 
     _eyes: dict = {}
 
@@ -74,7 +86,7 @@ class _NumpyOps:
     sin = staticmethod(_by_torch(torch.sin))
     sum = staticmethod(_by_torch(_TorchOps.sum))
     _eye = np.eye(3, dtype=bool)[:, :, None]
-    _rolls: dict = {}
+    _indices: dict = {}
 
     @staticmethod
     def cat(arrays, dim: int = 0) -> np.ndarray:
@@ -92,17 +104,18 @@ class _NumpyOps:
 
     @staticmethod
     def unbind(x: np.ndarray, dim: int = 0) -> tuple[np.ndarray, ...]:
-        lead = (slice(None),) * dim
-        return tuple(x[(*lead, i)] for i in range(x.shape[dim]))
+        if dim % x.ndim:
+            dim %= x.ndim
+            x = x.transpose(dim, *range(dim), *range(dim + 1, x.ndim))
+        return tuple(x)
 
     @classmethod
-    def roll(cls, x: np.ndarray, shift: int, dim: int) -> np.ndarray:
-        """``torch.roll`` as a gather (``np.roll`` costs several times more on small arrays)."""
-        key = (x.shape[dim], shift)
-        index = cls._rolls.get(key)
-        if index is None:
-            index = cls._rolls[key] = (np.arange(x.shape[dim]) - shift) % x.shape[dim]
-        return x.take(index, axis=dim)
+    def take(cls, x: np.ndarray, index: tuple[int, ...]) -> np.ndarray:
+        """The entries ``index`` of the first dimension (``torch.index_select``)."""
+        array = cls._indices.get(index)
+        if array is None:
+            array = cls._indices[index] = np.array(index)
+        return x.take(array, axis=0)
 
     @staticmethod
     def permute(x: np.ndarray, *dims: int) -> np.ndarray:
