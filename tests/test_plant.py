@@ -132,6 +132,27 @@ def test_near_singular_pose_is_rejected():
         check_workspace(worst, plant)
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_conditioning_check_names_what_the_condition_number_names(dtype):
+    """The bound-screened check raises exactly where ``torch.linalg.cond`` is not below the limit,
+    with its value, at every limit over a sweep through a singular yaw (plus a zero matrix)."""
+    from hcdrnn.plant.kinematics import check_conditioning, twist_jacobian
+
+    plant = default_params().replace(leg_length_min=None, leg_length_max=None)
+    q = torch.tensor(HOME_POSE, dtype=DT).repeat(400, 1)
+    q[:, 5] = torch.linspace(0, math.pi, 400, dtype=DT)
+    jx = twist_jacobian(leg_geometry(q, plant.tensors())).to(dtype).reshape(20, 20, 6, 6).clone()
+    jx[19, 7] = 0.0
+    cond = torch.linalg.cond(jx)
+    for limit in (3.0, 10.0, 30.0, 1e3, 1e6, float(cond[cond.isfinite()].max()) * 2):
+        bad = (~(cond < limit)).flatten().nonzero()
+        flat = int(bad[0])
+        expected = rf"sample \({flat // 20}, {flat % 20}\): condition number {float(cond.flatten()[flat]):.3g} "
+        with pytest.raises(WorkspaceError, match=expected):
+            check_conditioning(jx, limit)
+        check_conditioning(jx.flatten(0, 1)[:flat], limit)  # the samples before it pass
+
+
 # ---------------------------------------------------------------- dynamics: closed forms
 def test_static_equilibrium_equals_jacobian_transpose_closed_form(massless):
     q, _, _ = random_states(8, seed=1)

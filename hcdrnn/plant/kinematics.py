@@ -295,7 +295,7 @@ def check_workspace(q: torch.Tensor, params: StewartParams, max_condition: float
 def check_conditioning(jx: torch.Tensor, max_condition: float = MAX_CONDITION) -> None:
     """Raise :class:`WorkspaceError` naming the first sample whose leg Jacobian is near-singular."""
     with torch.no_grad():
-        cond = torch.linalg.cond(jx.reshape(-1, 6, 6)).reshape(jx.shape[:-2])
+        cond = _condition_numbers(jx.reshape(-1, 6, 6), max_condition).reshape(jx.shape[:-2])
     bad = ~(cond < max_condition)
     if bool(bad.any()):
         flat = int(bad.flatten().nonzero()[0])
@@ -303,3 +303,15 @@ def check_conditioning(jx: torch.Tensor, max_condition: float = MAX_CONDITION) -
             f"leg Jacobian is near-singular at sample {_index_of(flat, bad.shape)}: "
             f"condition number {float(cond.flatten()[flat]):.3g} ≥ {max_condition:.3g}"
         )
+
+
+def _condition_numbers(jx: torch.Tensor, max_condition: float) -> torch.Tensor:
+    """2-norm condition numbers of ``jx`` (B, 6, 6), or a bound below ``max_condition`` / 2 where one
+    holds: ``cond₂ ≤ ‖J‖_F ‖J⁻¹‖_F`` costs an LU instead of an SVD, which only the others get."""
+    j64 = jx.to(torch.float64)
+    inv, info = torch.linalg.inv_ex(j64)
+    bound = torch.linalg.matrix_norm(j64) * torch.linalg.matrix_norm(inv)
+    exact = ~((info == 0) & (bound < max_condition / 2))
+    if bool(exact.any()):
+        bound[exact] = torch.linalg.cond(jx[exact]).to(torch.float64)
+    return bound.to(jx.dtype)
