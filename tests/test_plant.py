@@ -499,6 +499,27 @@ def test_numpy_path_equals_the_torch_path_to_the_bit(plant, monkeypatch, batch, 
         assert same(out, call())
 
 
+@pytest.mark.parametrize("numpy_path", [True, False])
+def test_feedback_dynamics_equals_inverse_then_forward_to_the_bit(plant, monkeypatch, numpy_path):
+    """One geometry for both calls gives their bits, for one plant and a PlantBatch; forces that need
+    a gradient take the torch path and differentiate."""
+    from hcdrnn.plant.dynamics import feedback_dynamics
+    from hcdrnn.plant.params import PlantBatch
+
+    if not numpy_path:
+        _torch_only(monkeypatch)
+    q, qd, qdd = random_states(43, seed=3)
+    apply = lambda f: (f + 0.5 * qdd).clamp(-30.0, 30.0)  # noqa: E731
+    for p in (plant, PlantBatch(plant, 21.0 + torch.rand(43, dtype=DT), None)):
+        forces, accel = feedback_dynamics(q, qd, qdd, p, apply)
+        want = apply(inverse_dynamics(q, qd, qdd, p, check=False))
+        assert torch.equal(forces, want) and torch.equal(accel, forward_dynamics(q, qd, want, p))
+    scale = torch.tensor(1.0, dtype=DT, requires_grad=True)
+    forces, accel = feedback_dynamics(q, qd, qdd, plant, lambda f: f * scale)
+    (grad,) = torch.autograd.grad(accel.sum(), scale)
+    assert torch.equal(accel, forward_dynamics(q, qd, forces, plant)) and torch.isfinite(grad) and grad != 0
+
+
 def test_numpy_path_is_skipped_where_a_gradient_is_needed(plant):
     """Calls that autograd, forward-mode AD or ``torch.func`` must see run on torch and differentiate."""
     import torch.autograd.forward_ad as fwAD

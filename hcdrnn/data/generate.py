@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 from hcdrnn import __version__
 from hcdrnn.data.dataset import Dataset, TrajectoryRecord
 from hcdrnn.errors import ConfigError, WorkspaceError
-from hcdrnn.plant.dynamics import forward_dynamics, inverse_dynamics
+from hcdrnn.plant.dynamics import feedback_dynamics, inverse_dynamics
 from hcdrnn.plant.kinematics import check_workspace, inverse_kinematics
 from hcdrnn.plant.params import StewartParams, default_params
 from hcdrnn.plant.simulate import check_dt, check_state, first_failed_step, rk4_step
@@ -179,11 +179,10 @@ def track(
     try:
         for k in range(ff.shape[1]):
             desired = ref.pose_ddot[:, k] + kp * (ref.pose[:, k] - q) + kd * (ref.pose_dot[:, k] - qd)
-            force = (inverse_dynamics(q, qd, desired, params, check=False) + noise[:, k]).clamp(lo, hi)
-            out["pose"][:, k], out["pose_dot"][:, k], out["forces"][:, k] = q, qd, force
+            force, accel = feedback_dynamics(q, qd, desired, params, lambda f: (f + noise[:, k]).clamp(lo, hi))
+            out["pose"][:, k], out["pose_dot"][:, k], out["forces"][:, k], out["pose_ddot"][:, k] = q, qd, force, accel
             if (k + 1) % CHECK_EVERY == 0:
                 checked = _check_samples(out, params, checked, k + 1)
-            out["pose_ddot"][:, k] = accel = forward_dynamics(q, qd, force, params)
             if k + 1 < ff.shape[1]:
                 q, qd = rk4_step(q, qd, force, cfg.dt, params, substeps=cfg.substeps, accel=accel)
             if progress is not None:

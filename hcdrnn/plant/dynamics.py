@@ -38,7 +38,6 @@ from hcdrnn.plant.kinematics import (
     _matvec_t,
     _rotation,
     _rows,
-    _twist_jacobian,
     _unrows,
     check_conditioning,
     check_finite,
@@ -135,14 +134,25 @@ def inverse_dynamics(
         for x, name in zip(rows, ("pose", "pose rate", "pose acceleration")):
             check_finite(_unrows(x, shape), name)
     q, qd, qdd, pt = _backend_inputs(params, *rows)
-    geo = _geometry(q, pt)
-    jx = _twist_jacobian(geo)  # (B, 6, 6)
+    geo, jcols = posed = _posed(q, pt)
     if check:
         check_legs(_unrows(torch.as_tensor(geo.length), shape), params)
-        check_conditioning(torch.as_tensor(jx).reshape(*shape, 6, 6))
+        check_conditioning(torch.as_tensor(ops_of(jcols).permute(jcols, 2, 1, 0)).reshape(*shape, 6, 6))
+    return torch.as_tensor(_inverse_rows(posed, qd, qdd, pt)).reshape(*shape, 6)
+
+
+def _posed(q, pt: PlantTensors) -> tuple[_Geometry, torch.Tensor]:
+    """The leg geometry of batch-last poses ``q`` (6, B) and ``J_x`` stacked (:func:`_jacobian_cols`)."""
+    geo = _geometry(q, pt)
+    return geo, _jacobian_cols(geo)
+
+
+def _inverse_rows(posed: tuple, qd, qdd, pt: PlantTensors):
+    """Leg forces (B, 6) for batch-last rates and accelerations (6, B) at the poses of ``posed``."""
+    geo, jcols = posed
     w = _wrench(geo, pt, *_platform_motion(geo, qd, qdd))
-    forces = ops_of(w).solve(jx.swapaxes(-1, -2), w.T)  # J_xᵀ F = W
-    return torch.as_tensor(forces).reshape(*shape, 6)
+    xp = ops_of(w)
+    return xp.solve(xp.permute(jcols, 2, 0, 1), w.T)  # J_xᵀ F = W
 
 
 def _backend_inputs(params: StewartParams | PlantBatch, *rows: torch.Tensor) -> tuple:
@@ -228,20 +238,39 @@ def forward_dynamics(
     """
     total = forces if disturbance is None else forces + disturbance
     shape = broadcast_shapes(q.shape, qd.shape, total.shape)[:-1]
-    rows = _backend_inputs(params, *(_rows(x.expand(*shape, 6)) for x in (q, qd, total)))
-    return _unrows(torch.as_tensor(_forward_rows(*rows)), shape).contiguous()
+    q, qd, load, pt = _backend_inputs(params, *(_rows(x.expand(*shape, 6)) for x in (q, qd, total)))
+    return _unrows(torch.as_tensor(_forward_rows(_posed(q, pt), qd, load, pt)), shape).contiguous()
 
 
-def _forward_rows(q, qd, load, pt: PlantTensors):
-    """Pose acceleration (6, B) of batch-last poses, rates and leg loads (6, B), in their namespace."""
-    xp = ops_of(q)
-    geo = _geometry(q, pt)
-    jcols = _jacobian_cols(geo)
+def _forward_rows(posed: tuple, qd, load, pt: PlantTensors):
+    """Pose acceleration (6, B) for batch-last rates and leg loads (6, B) at the poses of ``posed``."""
+    geo, jcols = posed
+    xp = ops_of(qd)
     # With p̈ = 0 and η̈ = 0 (so α = Ė η̇): M_x [p̈; α − Ė η̇] = J_xᵀ (F + d) − w0.
     w0 = _wrench(geo, pt, *_platform_motion(geo, qd))  # (6, B)
     rhs = _contract(jcols, load[None], 1) - w0
     acc = xp.solve(_task_mass_matrix(geo, pt, jcols), rhs.T)
     return xp.cat((acc[:, :3].T, _euler_accel_rows(geo, acc[:, 3:].T)))
+
+
+def feedback_dynamics(q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, params: StewartParams | PlantBatch,
+                      apply) -> tuple[torch.Tensor, torch.Tensor]:
+    """Forces ``apply(inverse_dynamics(q, qd, qdd, params, check=False))`` and the pose acceleration
+    ``forward_dynamics(q, qd, forces, params)`` they give, both (..., 6), on one leg geometry.
+
+    ``apply`` maps the inverse dynamics' forces to the applied ones (..., 6), e.g. adding noise and
+    clipping; the results have the bits of the two calls.
+    """
+    shape = broadcast_shapes(q.shape, qd.shape, qdd.shape)[:-1]
+    qr, qdr, qddr, pt = _backend_inputs(params, *(_rows(x.expand(*shape, 6)) for x in (q, qd, qdd)))
+    posed = _posed(qr, pt)
+    forces = apply(torch.as_tensor(_inverse_rows(posed, qdr, qddr, pt)).reshape(*shape, 6))
+    load = _rows(forces.expand(*shape, 6))
+    if not isinstance(qr, torch.Tensor):
+        if not numpy_ready(load):  # ``apply`` made forces that need the torch path
+            return forces, forward_dynamics(q, qd, forces, params)
+        load = load.numpy()
+    return forces, _unrows(torch.as_tensor(_forward_rows(posed, qdr, load, pt)), shape).contiguous()
 
 
 def mass_matrix(q: torch.Tensor, params: StewartParams) -> torch.Tensor:

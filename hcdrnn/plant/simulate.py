@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 
 from hcdrnn.errors import ConfigError, SimulationError
-from hcdrnn.plant.dynamics import _backend_inputs, _forward_rows
+from hcdrnn.plant.dynamics import _backend_inputs, _forward_rows, _posed
 from hcdrnn.plant.kinematics import _rows, _unrows, check_legs, inverse_kinematics
 from hcdrnn.plant.params import PlantBatch, StewartParams
 from hcdrnn.shapes import broadcast_shapes
@@ -45,7 +45,7 @@ def rk4_step(
     def f(q_, qd_, known=None):
         if stages is not None:
             stages.append((unrows(q_), unrows(qd_)))
-        return qd_, _forward_rows(q_, qd_, load, pt) if known is None else known
+        return qd_, _forward_rows(_posed(q_, pt), qd_, load, pt) if known is None else known
 
     for i in range(substeps):
         k1q, k1v = f(q, qd, first[0] if i == 0 and first else None)
