@@ -209,7 +209,7 @@ def _task_mass_matrix(geo: _Geometry, pt: PlantTensors, jcols: torch.Tensor) -> 
     trace = rr[0, 0] + rr[1, 1] + rr[2, 2]
     eye = xp.eye3(s0)
     signed = xp.cat((xp.zeros_like(s0), s1, -s1))
-    skew = xp.cat([signed[k : k + 1] for k in _SKEW_ROWS]).reshape(3, 3, -1)  # [s1]×, +0.0 diagonal
+    skew = xp.take(signed, _SKEW_ROWS).reshape(3, 3, -1)  # [s1]×, +0.0 diagonal
     rot = _rotation(geo)
     r_i = xp.permute(xp.matmul(rot, pt.inertia), 1, 2, 0)  # (3, 3, B) [i, k]
     rir = _contract(r_i[:, None], geo.R[None, :, :, 0], 2)  # R I Rᵀ
