@@ -1,12 +1,13 @@
-"""Shape helpers shared by the plant, the models and the controllers."""
+"""Shape and conversion helpers shared by the plant, the models, the optimizers and the controllers."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 
-__all__ = ["broadcast_shapes"]
+__all__ = ["broadcast_shapes", "to_numpy"]
 
 
 def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
@@ -23,3 +24,15 @@ def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
             raise RuntimeError(f"shapes {[tuple(s) for s in shapes]} cannot be broadcast together")
         out.append(sizes.pop() if sizes else 1)
     return torch.Size(out)
+
+
+def to_numpy(x: torch.Tensor, dtype: torch.dtype | None = None) -> np.ndarray:
+    """``x.detach().cpu().to(dtype).numpy()``, skipping the steps that change nothing (each one a torch
+    dispatch, which small hot-path conversions would mostly consist of)."""
+    if x.requires_grad:
+        x = x.detach()
+    if x.device.type != "cpu":
+        x = x.cpu()
+    if dtype is not None and x.dtype != dtype:
+        x = x.to(dtype)
+    return x.numpy()

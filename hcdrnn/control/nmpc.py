@@ -75,6 +75,7 @@ from torch import Tensor
 from hcdrnn.control.base import Measurement, ReferenceWindow, StepInfo
 from hcdrnn.control.predictors import Predictor
 from hcdrnn.errors import ConfigError, SimulationError, WorkspaceError
+from hcdrnn.shapes import to_numpy
 
 __all__ = ["NUMERICAL_FAILURES", "NMPCController", "NMPCProblem", "NMPCResult"]
 
@@ -633,13 +634,6 @@ class NMPCController:
         return forces, info
 
 
-def _numpy(x: Tensor, dtype: torch.dtype) -> np.ndarray:
-    """``x.detach().to(dtype).numpy()`` without the steps that change nothing (each one a torch dispatch)."""
-    if x.requires_grad:
-        x = x.detach()
-    return (x if x.dtype == dtype else x.to(dtype)).numpy()
-
-
 def _every(x: np.ndarray) -> bool:
     """``x.all()``, by a count of the nonzero entries (cheaper than a reduction on small arrays)."""
     return np.count_nonzero(x) == x.size
@@ -807,9 +801,9 @@ class _NumpySolver:
         if not self._bind():
             return None
         dtype = p.dtype
-        R = _numpy(reference, dtype)
-        u = self.clip_previous(_numpy(u_prev, dtype))
-        U = np.repeat(u[:, None], p.hu, 1) if initial_guess is None else _numpy(initial_guess, dtype)
+        R = to_numpy(reference, dtype)
+        u = self.clip_previous(to_numpy(u_prev, dtype))
+        U = np.repeat(u[:, None], p.hu, 1) if initial_guess is None else to_numpy(initial_guess, dtype)
         U = self.project(U, u)
         try:
             run = self.paper if p.solver == "paper" else self.gauss_newton

@@ -44,6 +44,7 @@ from torch import Tensor, nn
 
 from hcdrnn.models.baselines import GRU, MLP
 from hcdrnn.models.drnn import DRNN, HCDRNN
+from hcdrnn.shapes import to_numpy
 
 __all__ = ["AffineMap", "ArrayLinearisation", "Versions", "module_version", "supported_member", "tensor_leaves",
            "versions"]
@@ -57,13 +58,6 @@ def module_version(module: nn.Module) -> tuple[int, ...]:
 def supported_member(member: nn.Module) -> bool:
     """Whether :class:`ArrayLinearisation` has a head for this member stack."""
     return type(member) in (DRNN, HCDRNN, MLP, GRU)
-
-
-def _np(x: Tensor) -> np.ndarray:
-    """``x.detach().cpu().numpy()`` without the steps that change nothing (each one a torch dispatch)."""
-    if x.requires_grad:
-        x = x.detach()
-    return (x if x.device.type == "cpu" else x.cpu()).numpy()
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
@@ -103,26 +97,26 @@ class ArrayLinearisation:
                     lin = lin + ts[:, None] * (array.skip_weight[lv].unsqueeze(1) @ M).squeeze(1)
                     lin_b = ts * array.skip_bias[lv]
                 drive_b = torch.zeros(drive.shape[0], dtype=dtype) if b is None else b[lv].flatten()
-                self.rows.append(_np(torch.cat([drive, lin])))
-                self.bias.append(_np(torch.cat([drive_b, lin_b]))[:, None])
+                self.rows.append(to_numpy(torch.cat([drive, lin])))
+                self.bias.append(to_numpy(torch.cat([drive_b, lin_b]))[:, None])
         self.K = W.shape[1]
         self.kind = "gru" if isinstance(member, GRU) else "mlp" if isinstance(member, MLP) else "drnn"
-        p = {n: _np(t) for n, t in member.named_parameters()}
-        ts_g = np.tile(_np(ts), cfg.hp)  # σ_r of every group g = 6k + j
+        p = {n: to_numpy(t) for n, t in member.named_parameters()}
+        ts_g = np.tile(to_numpy(ts), cfg.hp)  # σ_r of every group g = 6k + j
         self.w_out = p["w_out"] * ts_g[:, None]  # (G, K'), σ_r folded into the read-out
         self.b_out = None if member.b_out is None else p["b_out"] * ts_g
         self.w_levels = self.w_out[: 6 * hp].reshape(hp, 6, -1)  # (hp, 6, K'): the read-out of each level
         if self.kind == "mlp":
-            self.layers = [(_np(w), None if not member.biases else _np(member.biases[i])) for i, w in
+            self.layers = [(to_numpy(w), None if not member.biases else to_numpy(member.biases[i])) for i, w in
                            enumerate(member.weights)][1:]
         if self.kind == "drnn":
             self.w_ctx = p["w_ctx"][: 6 * hp]
-            self.chaos = _np(member.chaos)[: 6 * hp] if isinstance(member, HCDRNN) else None
+            self.chaos = to_numpy(member.chaos)[: 6 * hp] if isinstance(member, HCDRNN) else None
         if self.kind == "gru":
             self.w_hh = p["w_hh"]
             self.b_hh = None if member.b_hh is None else p["b_hh"]
-        self.pose_mean, self.pose_scale = _np(array.pose_mean), _np(array.pose_scale)
-        self.force_mean, self.force_scale = _np(array.force_mean), _np(array.force_scale)
+        self.pose_mean, self.pose_scale = to_numpy(array.pose_mean), to_numpy(array.pose_scale)
+        self.force_mean, self.force_scale = to_numpy(array.force_mean), to_numpy(array.force_scale)
         stack = lambda pose, force: np.concatenate([np.tile(pose, cfg.n_y), np.tile(force, cfg.n_u - 1)])  # noqa: E731
         self.hist_mean = stack(self.pose_mean, self.force_mean)  # of the history [y(t−n_y+1) … y(t); u(…) … u(t−1)]
         self.hist_scale = stack(self.pose_scale, self.force_scale)
@@ -177,21 +171,21 @@ class ArrayLinearisation:
         if self.kind == "drnn":
             weight = self.w_ctx  # (G, n, v)
             if self.chaos is not None:  # HCDRNN: W^D − a·Z(t)
-                z = _np(torch.cat([level.z for level in levels], -2))  # (B, G, n)
+                z = to_numpy(torch.cat([level.z for level in levels], -2))  # (B, G, n)
                 weight = weight - (self.chaos[:, None] * z)[..., None]
-            context = _np(torch.cat([level.context for level in levels], -3))  # (B, G, n, v)
+            context = to_numpy(torch.cat([level.context for level in levels], -3))  # (B, G, n, v)
             drive = (weight * context).sum(-1).reshape(*context.shape[:-3], self.hp, 6 * self.K)
             offset = np.zeros((*drive.shape[:-1], 6 * self.K + 6), dtype=drive.dtype)
             offset[..., : 6 * self.K] = drive
             return {"offset": offset.reshape(*drive.shape[:-2], -1)}  # (B, hp·(6K + 6)), 0 on the affine rows
         if self.kind == "gru":
-            return {"h": _np(torch.cat([level.hidden for level in levels], -2))}  # (B, G, h)
+            return {"h": to_numpy(torch.cat([level.hidden for level in levels], -2))}  # (B, G, h)
         return {}
 
     def context(self, pose_hist: Tensor, force_hist: Tensor, terms: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """NumPy constants of one solve: the history and bias part of every level's ``R_k Z`` (with the
         state's drive offset of :meth:`state_terms` ``terms``) and the other state terms."""
-        ph, fh = _np(pose_hist), _np(force_hist)
+        ph, fh = to_numpy(pose_hist), to_numpy(force_hist)
         y = ph[..., ph.shape[-2] - self.n_y :, :].reshape(*ph.shape[:-2], -1)  # (B, n_y·6)
         u = fh[..., fh.shape[-2] - (self.n_u - 1) :, :].reshape(*fh.shape[:-2], -1)
         hist = (np.concatenate([y, u], -1) - self.hist_mean) / self.hist_scale  # normalised
@@ -359,7 +353,7 @@ class AffineMap:
             predictor.pose_hist, predictor.force_hist = saved
         c = Y[-1]
         M = (Y[:-1] - c).T  # (hp·6, size)
-        self.c, self.M_h, self.M_F = _np(c), _np(M[:, : ny + nu]), _np(M[:, ny + nu :])
+        self.c, self.M_h, self.M_F = to_numpy(c), to_numpy(M[:, : ny + nu]), to_numpy(M[:, ny + nu :])
         self.n_y, self.n_u = n_y, n_u
 
     def __call__(self, pose_hist: Tensor, force_hist: Tensor, forces: np.ndarray,
@@ -367,7 +361,7 @@ class AffineMap:
         """``Ŷ (..., B, hp, 6)`` and, given ``seed = ∂F/∂U``, the constant ``∂Ŷ/∂U`` broadcast to the batch."""
         h = torch.cat([pose_hist[:, pose_hist.shape[1] - self.n_y :].flatten(1),
                        force_hist[:, force_hist.shape[1] - (self.n_u - 1) :].flatten(1)], 1)
-        base = _np(h) @ self.M_h.T + self.c  # (B, hp·6)
+        base = to_numpy(h) @ self.M_h.T + self.c  # (B, hp·6)
         lead = forces.shape[:-2]
         Y = (base + forces.reshape(*lead, -1) @ self.M_F.T).reshape(forces.shape)
         if seed is None:

@@ -38,6 +38,7 @@ from hcdrnn.errors import ConfigError
 from hcdrnn.models.array import PredictorArray, Windows
 from hcdrnn.models.drnn import DRNN, HCDRNN, Z_FLOOR
 from hcdrnn.optim.dead_zone import F_PRIME_FLOOR, DeadZone
+from hcdrnn.shapes import to_numpy
 
 __all__ = ["check_lengths", "numpy_epoch", "numpy_predict", "numpy_supported"]
 
@@ -54,10 +55,6 @@ def check_lengths(lengths: list[int], batch: int, steps: int) -> None:
         raise ValueError(f"lengths must give one non-increasing count per stream, got {lengths}")
     if lengths and (lengths[0] > steps or lengths[-1] < 0):
         raise ValueError(f"lengths must lie in [0, {steps}], got {lengths}")
-
-
-def _np(x: Tensor) -> np.ndarray:
-    return x.detach().cpu().numpy()
 
 
 class _Layout:
@@ -138,7 +135,7 @@ def _inputs(array: PredictorArray, windows: Windows, lay: _Layout, teacher_forci
         if teacher_forcing:
             parts.append(target.flatten(-2))
         fixed = torch.cat(parts, -1).transpose(0, 1)
-    return np.ascontiguousarray(_np(fixed)), np.ascontiguousarray(_np(target.flatten(-2).transpose(0, 1)))
+    return np.ascontiguousarray(to_numpy(fixed)), np.ascontiguousarray(to_numpy(target.flatten(-2).transpose(0, 1)))
 
 
 class _Net:
@@ -147,18 +144,18 @@ class _Net:
 
     def __init__(self, array: PredictorArray, lay: _Layout, batch: int, optimizer: DeadZone | None = None) -> None:
         member = array.member
-        self.w_in, self.w_ctx, self.w_out = (_np(p).copy() for p in (member.w_in, member.w_ctx, member.w_out))
+        self.w_in, self.w_ctx, self.w_out = (to_numpy(p).copy() for p in (member.w_in, member.w_ctx, member.w_out))
         if optimizer is not None:
-            self.deltas = [_np(d).copy() for d in optimizer.group_deltas(optimizer.param_groups[0])]  # out, inp, ctx
+            self.deltas = [to_numpy(d).copy() for d in optimizer.group_deltas(optimizer.param_groups[0])]  # out, inp, ctx
         dtype = self.w_in.dtype
         g, n, v = self.w_ctx.shape
         self.context = np.zeros((batch, g, n, v), dtype)  # Γ(t-1), newest first
         self.hcdrnn = isinstance(member, HCDRNN)
         if self.hcdrnn:
             self.zeta = member.config.zeta
-            self.z = _np(member.z0).copy()  # (G, n): Z(t), the same in every stream
-            self.chaos = _np(member.chaos)[:, None]  # (G, 1)
-        self.ts_g = np.tile(_np(array.target_scale), lay.hp)[:, None]  # (G, 1): σ_r of network g
+            self.z = to_numpy(member.z0).copy()  # (G, n): Z(t), the same in every stream
+            self.chaos = to_numpy(member.chaos)[:, None]  # (G, 1)
+        self.ts_g = np.tile(to_numpy(array.target_scale), lay.hp)[:, None]  # (G, 1): σ_r of network g
         self.q = lay.q_const.astype(dtype)
 
     def context_term(self, out: np.ndarray) -> None:
