@@ -239,7 +239,12 @@ def forward_dynamics(
     total = forces if disturbance is None else forces + disturbance
     shape = broadcast_shapes(q.shape, qd.shape, total.shape)[:-1]
     q, qd, load, pt = _backend_inputs(params, *(_rows(x.expand(*shape, 6)) for x in (q, qd, total)))
-    return _unrows(torch.as_tensor(_forward_rows(_posed(q, pt), qd, load, pt)), shape).contiguous()
+    return _batched(_forward_rows(_posed(q, pt), qd, load, pt), shape)
+
+
+def _batched(rows, shape: torch.Size) -> torch.Tensor:
+    """Batch-last rows (d, B), a tensor or a NumPy array, as a contiguous tensor (..., d)."""
+    return _unrows(torch.as_tensor(rows), shape).contiguous()
 
 
 def _forward_rows(posed: tuple, qd, load, pt: PlantTensors):
@@ -270,7 +275,7 @@ def feedback_dynamics(q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, para
         if not numpy_ready(load):  # ``apply`` made forces that need the torch path
             return forces, forward_dynamics(q, qd, forces, params)
         load = load.numpy()
-    return forces, _unrows(torch.as_tensor(_forward_rows(posed, qdr, load, pt)), shape).contiguous()
+    return forces, _batched(_forward_rows(posed, qdr, load, pt), shape)
 
 
 def mass_matrix(q: torch.Tensor, params: StewartParams) -> torch.Tensor:

@@ -72,8 +72,9 @@ class _TorchOps:
 
 
 def _by_torch(fn):
-    """``fn`` of torch applied to NumPy arrays, on their memory."""
-    return lambda x, *args, **kwargs: fn(torch.from_numpy(x), *args, **kwargs).numpy()
+    """``fn`` of torch applied to NumPy arrays (its array arguments, on their memory)."""
+    return lambda *args, **kwargs: fn(*(torch.from_numpy(a) if isinstance(a, np.ndarray) else a for a in args),
+                                      **kwargs).numpy()
 
 
 class _NumpyOps:
@@ -85,6 +86,8 @@ class _NumpyOps:
     cos = staticmethod(_by_torch(torch.cos))
     sin = staticmethod(_by_torch(torch.sin))
     sum = staticmethod(_by_torch(_TorchOps.sum))
+    matmul = staticmethod(_by_torch(torch.matmul))
+    solve = staticmethod(_by_torch(torch.linalg.solve))
     _eye = np.eye(3, dtype=bool)[:, :, None]
     _indices: dict = {}
 
@@ -120,14 +123,6 @@ class _NumpyOps:
     @staticmethod
     def permute(x: np.ndarray, *dims: int) -> np.ndarray:
         return x.transpose(dims)
-
-    @staticmethod
-    def matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return torch.matmul(torch.from_numpy(a), torch.from_numpy(b)).numpy()
-
-    @staticmethod
-    def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return torch.linalg.solve(torch.from_numpy(a), torch.from_numpy(b)).numpy()
 
     @classmethod
     def eye3(cls, like: np.ndarray) -> np.ndarray:

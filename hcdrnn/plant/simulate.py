@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import torch
 
 from hcdrnn.errors import ConfigError, SimulationError
-from hcdrnn.plant.dynamics import _backend_inputs, _forward_rows, _posed
-from hcdrnn.plant.kinematics import _rows, _unrows, check_legs, inverse_kinematics
+from hcdrnn.plant.dynamics import _backend_inputs, _batched, _forward_rows, _posed
+from hcdrnn.plant.kinematics import _rows, check_legs, inverse_kinematics
 from hcdrnn.plant.params import PlantBatch, StewartParams
 from hcdrnn.shapes import broadcast_shapes
 
@@ -39,12 +39,11 @@ def rk4_step(
     shape = broadcast_shapes(q.shape, qd.shape, total.shape)[:-1]
     given = (q, qd, total) if accel is None else (q, qd, total, accel)
     q, qd, load, *first, pt = _backend_inputs(params, *(_rows(x.expand(*shape, 6)) for x in given))
-    unrows = lambda x: _unrows(torch.as_tensor(x), shape).contiguous()  # noqa: E731
     h = dt / substeps
 
     def f(q_, qd_, known=None):
         if stages is not None:
-            stages.append((unrows(q_), unrows(qd_)))
+            stages.append((_batched(q_, shape), _batched(qd_, shape)))
         return qd_, _forward_rows(_posed(q_, pt), qd_, load, pt) if known is None else known
 
     for i in range(substeps):
@@ -54,7 +53,7 @@ def rk4_step(
         k4q, k4v = f(q + h * k3q, qd + h * k3v)
         q = q + (h / 6.0) * (k1q + 2 * k2q + 2 * k3q + k4q)
         qd = qd + (h / 6.0) * (k1v + 2 * k2v + 2 * k3v + k4v)
-    return unrows(q), unrows(qd)
+    return _batched(q, shape), _batched(qd, shape)
 
 
 @dataclass
