@@ -131,11 +131,11 @@ def test_numpy_active_set_step_equals_torch():
 
 
 def test_free_step_is_the_active_set_solution_when_no_limit_binds():
-    """With loose limits the damped Gauss–Newton step is taken directly (no working set); it equals the torch
-    active-set solve, and with tight limits the direct step is refused (a limit would block it)."""
+    """With loose limits the damped Gauss–Newton step is taken directly (no interior-point crash, no round); it
+    equals the torch active-set solve, and with tight limits the direct step is refused (a limit would block it)."""
     g = np.random.default_rng(4)
     pred = random_context(random_array("hcdrnn", "all", hp=4, seed=2))
-    taken = 0
+    direct = 0
     for trial in range(20):
         hu, batch = int(g.integers(1, 5)), int(g.integers(1, 4))
         problem = NMPCProblem(pred, hp=4, hu=hu, solver="gauss_newton", u_min=0.0, u_max=16.0, du_max=5.0)
@@ -145,18 +145,57 @@ def test_free_step_is_the_active_set_solution_when_no_limit_binds():
         A = problem._residual_jacobian(torch.tensor(0.1 * g.standard_normal((batch, 24, n))),
                                        torch.zeros(batch, 24, dtype=torch.bool))
         r = torch.tensor(0.1 * g.standard_normal((batch, A.shape[1])))
-        free = solver._free_step
-        steps = []
-        solver._free_step = lambda *a, f=free, s=steps: s.append(f(*a)) or s[-1]  # record what it returns
+        crashes = []
+        solver._crash = lambda *a, f=solver._crash, seen=crashes: seen.append(1) or f(*a)  # count the crashes
         ref = problem._active_set_step(U, r, A, u_prev, rounds=4 * n)
         new = solver.active_set_step(U.numpy(), r.numpy(), A.numpy(), u_prev.numpy(), 4 * n)
+        del solver._crash
         assert np.abs(new - ref.numpy()).max() <= TOL * (1 + float(U.abs().max())), trial
-        taken += sum(step is not None for step in steps)
-    assert taken > 10
+        direct += not crashes
+    assert direct > 10
     tight = _NumpySolver.of(NMPCProblem(pred, hp=4, hu=1, solver="gauss_newton", **TIGHT))
-    H, g0 = np.eye(6)[None], np.full((1, 6), -10.0)  # the free step +10 N on every leg, rate limit 0.6 N
     zero = np.zeros((1, 12))
-    assert tight._free_step(H, g0, zero - 0.6, zero + 0.6, 1e-12) is None
+    assert tight._blocks(np.full((1, 6), 10.0), zero - 0.6, zero + 0.6, 1e-12)  # +10 N on every leg, rate limit 0.6 N
+    assert not tight._blocks(np.full((1, 6), 0.5), zero - 0.6, zero + 0.6, 1e-12)
+
+
+def _jump_problem(seed: int, hu: int = 4, batch: int = 1):
+    """A model step that wants a large jump of every force: most rate limits bind at the minimiser."""
+    g = np.random.default_rng(seed)
+    pred = random_context(random_array("mlp", "own", hp=4, seed=seed))
+    problem = NMPCProblem(pred, hp=4, hu=hu, solver="gauss_newton", **TIGHT)
+    n = 6 * hu
+    u_prev = problem.clip_previous(torch.tensor(8.0 + 0.5 * g.standard_normal((batch, 6))))
+    U = problem.project(u_prev.unsqueeze(1).repeat(1, hu, 1), u_prev)
+    jac = torch.tensor(1e-2 * (g.standard_normal((batch, 24, n)) + np.tile(np.eye(6), (4, hu))))
+    A = problem._residual_jacobian(jac, torch.zeros(batch, 24, dtype=torch.bool))
+    r = torch.zeros(batch, A.shape[1], dtype=D)
+    r[:, :24] = torch.tensor(g.choice([-1.0, 1.0], (batch, 6))).repeat(1, 4) * 500.0  # far targets, per leg
+    return problem, U, r, A, u_prev
+
+
+@pytest.mark.parametrize("seed, batch", [(0, 1), (1, 1), (2, 3)])
+def test_interior_point_finds_the_active_set_of_a_many_limit_step(seed, batch):
+    """On steps where most of the 2·H_u·6 limits bind, the interior-point method names exactly the limits active
+    at the torch reference's minimiser (known answer), and the crash and rounds reach that minimiser."""
+    problem, U, r, A, u_prev = _jump_problem(seed, batch=batch)
+    n = A.shape[-1]
+    ref = problem._active_set_step(U, r, A, u_prev, rounds=4 * n)
+    solver = _NumpySolver.of(problem)
+    found = []
+    solver._interior_point = lambda *a, f=solver._interior_point: found.append(f(*a)) or found[-1]
+    try:
+        new = solver.active_set_step(U.numpy(), r.numpy(), A.numpy(), u_prev.numpy(), 4 * n)
+    finally:
+        del solver._interior_point
+    assert np.abs(new - ref.numpy()).max() <= TOL * (1 + float(U.abs().max()))
+    assert len(found) == 1
+    c = np.concatenate([ref.flatten(1).numpy() @ solver.D.T, ref.flatten(1).numpy()], 1)  # C δ at the reference
+    lo, hi = solver._step_bounds(U.flatten(1).numpy(), u_prev.numpy())
+    at = np.where(np.abs(c - lo) <= 1e-9, -1, np.where(np.abs(c - hi) <= 1e-9, 1, 0))
+    assert (at != 0).sum() >= n // 2  # many limits do bind
+    assert np.array_equal(solver._independent(found[0]), solver._independent(at))
+
 
 
 @pytest.mark.parametrize("du_max", [0.3, 50.0])  # the rate limits bind, or only the box does

@@ -66,7 +66,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -657,22 +657,45 @@ def _tolerances(dtype: np.dtype) -> tuple[float, float]:
     return max(1e-12, 64 * eps), max(1e-9, 1e3 * eps)
 
 
+class _QP(NamedTuple):
+    """One Gauss–Newton model ``‖r + A δ‖² + λ‖δ‖²`` over ``lo ≤ C δ ≤ hi``, as the active-set rounds use it."""
+
+    lo: np.ndarray  # (B, 2n) bounds of C δ, lo ≤ 0 ≤ hi
+    hi: np.ndarray
+    g0: np.ndarray  # (B, n) ½∇ at δ = 0, Aᵀr
+    H: np.ndarray  # (B, n, n) AᵀA + λI
+    R0: np.ndarray  # (B, n, n) A = Q₀R₀
+    b0: np.ndarray  # (B, n) Q₀ᵀr
+    sqrt_damping: float
+    rel: float  # activity and blocking tolerance (relative)
+    release_tol: float  # multiplier release tolerance (relative)
+
+
 class _NumpySolver:
     """The solvers of :class:`NMPCProblem` in NumPy, for predictors with a fast path (``linearise``).
 
-    The same algorithms as the torch methods (the reference, ``fast_solver=False``), step for step:
-    :meth:`project`, :meth:`residuals`, the residual Jacobian, the Gauss–Newton iteration with its
-    line search (the backtracks as one batch), the active-set solve (same working sets, null-space
-    projector and multipliers) and the paper's update; a few dozen NumPy calls per iteration instead of
-    hundreds of torch ops. Changes of order, none of the iterates: ``A = Q₀R₀`` once per iteration, so
-    each round's least squares is on ``R₀`` (``H_u·6`` rows) instead of ``A``, by QR (NumPy's batched
-    ``qr``; the reference: ``torch.linalg.lstsq``); a working set's system is solved on its rows only;
-    when no limit is working at the start and none blocks the free step ``−H⁻¹g₀`` (the usual case on
-    smooth paths), that step is the first and last round and is taken without the QRs; the projection
-    returns the box clip when it already meets the rate limits (then the sequential clip's result).
-    They agree to rounding (``tests/test_fast_solver.py``: 1e−10 in
-    U, Ŷ and J, the same active limits, iterations and convergence flags, on random problems with
-    binding box, rate and output limits, B = 1 and B > 1, fixed legs, both solvers, arrays and ARX).
+    The same algorithms as the torch methods (the reference, ``fast_solver=False``): :meth:`project`,
+    :meth:`residuals`, the residual Jacobian, the Gauss–Newton iteration with its line search (the
+    backtracks as one batch) and the paper's update, step for step; a few dozen NumPy calls per iteration
+    instead of hundreds of torch ops. The active-set solve reaches the same minimiser of the model (unique:
+    ``H = AᵀA + λI`` is positive definite and the feasible set convex) by another route:
+
+    * where no limit blocks the free step ``−H⁻¹g₀`` (the usual case on smooth paths), that step is the
+      answer, taken without any round;
+    * else an interior-point solve of the same model names the limits active at its minimiser
+      (:meth:`_interior_point`, Mehrotra's method, 7–25 iterations of one ``n × n`` inverse each), and the
+      primal active-set rounds of the reference start from that working set (:meth:`_crash`) instead of
+      ``δ = 0``: usually one round confirms it (every multiplier rightly signed), where the reference adds
+      one limit per round (up to 2·H_u·6 of them at a raw step of the reference). A misjudged limit only
+      costs rounds: the rounds, as the reference's, end at the exact constrained minimiser;
+    * each round's least squares is on ``R₀`` (``A = Q₀R₀`` once per iteration; ``H_u·6`` rows instead of
+      ``A``'s), by QR (the reference: ``torch.linalg.lstsq``), and a working set's system on its rows only.
+
+    The projection returns the box clip when it already meets the rate limits (then the sequential clip's
+    result). Both agree to rounding (``tests/test_fast_solver.py``: 1e−10 in U, Ŷ and J, the same active
+    limits, iterations and convergence flags, on random problems with binding box, rate and output limits,
+    B = 1 and B > 1, fixed legs, both solvers, arrays and ARX; and the interior-point method's active set
+    equal to the reference minimiser's on steps where most limits bind).
     """
 
     def __init__(self, problem: NMPCProblem) -> None:
@@ -698,6 +721,9 @@ class _NumpySolver:
         self.cols = np.tile(b["free"].numpy(), problem.hu).astype(self.dtype)  # free columns of A
         self.eye = np.eye(n, dtype=self.dtype)
         self.CCt = k["CCt"].numpy()
+        live = np.tile(self.use, 2) & np.isfinite(np.concatenate([self.lower, self.upper]))  # limits that can bind
+        G = np.concatenate([self.C, -self.C])[live]
+        self._inequalities = (G, np.ascontiguousarray(G.T), live)  # the interior-point method's G δ − h ≥ 0
 
     @staticmethod
     def of(problem: NMPCProblem) -> "_NumpySolver":
@@ -839,10 +865,11 @@ class _NumpySolver:
         return U, self.linearise(U, jacobian=False)[0], it, converged
 
     def active_set_step(self, U, r, A, u_prev, rounds):
-        """:meth:`NMPCProblem._active_set_step` (the least squares of a round on ``R₀``, class doc)."""
+        """:meth:`NMPCProblem._active_set_step`'s minimiser: the free step where no limit blocks it, else the
+        rounds from the interior-point crash (class doc)."""
         p = self.problem
         batch, n = A.shape[0], A.shape[-1]
-        dt, C, use = A.dtype, self.C, self.use
+        dt = A.dtype
         Uf = U.reshape(batch, n)
         lo, hi = self._step_bounds(Uf, u_prev)
         rel, release_tol = _tolerances(dt)
@@ -850,35 +877,32 @@ class _NumpySolver:
         At = A.transpose(0, 2, 1)
         g0 = (At @ r[..., None])[..., 0]
         H = At @ A + p.damping * self.eye
-        if _every(lo < -tol) and _every(hi > tol):  # no limit near its bound: the working set at δ = 0 is empty
-            state = None
-        else:
-            state = self._initial_working_set(lo, hi, tol, g0 @ C.T)
-        if state is None or not _some(state):  # the first round from an empty working set: the free minimiser, if feasible
-            free = self._free_step(H, g0, lo, hi, rel)
-            if free is not None:
-                return self.project(U + free.reshape(U.shape), u_prev) - U
-            state = np.zeros((batch, 2 * n), dtype=np.int64) if state is None else state
+        free = -np.linalg.solve(H, g0[..., None])[..., 0]  # the model's minimiser with no limit
+        if not self._blocks(free, lo, hi, rel):  # feasible: the constrained minimiser too
+            return self.project(U + free.reshape(U.shape), u_prev) - U
         # ‖r + A δ‖² = ‖Q₀ᵀr + R₀ δ‖² + const (A = Q₀R₀): each round's least squares on R₀ (n rows), not A
         Q0, R0 = np.linalg.qr(A)
-        b0 = (Q0.transpose(0, 2, 1) @ r[..., None])[..., 0]
-        lm = np.broadcast_to(math.sqrt(p.damping) * self.eye, (batch, n, n))
-        zeros = np.zeros((batch, n, 1), dtype=dt)
-        delta = np.zeros((batch, n), dtype=dt)
-        c = np.zeros((batch, 2 * n), dtype=dt)  # C δ
+        qp = _QP(lo, hi, g0, H, R0, (Q0.transpose(0, 2, 1) @ r[..., None])[..., 0], math.sqrt(p.damping), rel, release_tol)
+        state, delta, c = self._crash(qp, tol)
+        delta = self._rounds(qp, state, delta, c, rounds)
+        return self.project(U + delta.reshape(U.shape), u_prev) - U
+
+    def _rounds(self, qp: "_QP", state, delta, c, rounds):
+        """The primal active-set method (:meth:`NMPCProblem._active_set_step`, at most ``rounds`` rounds) from the
+        feasible step ``delta`` (B, n), ``c = C δ``, on the working set ``state`` (limits at their bound there,
+        linearly independent); returns the final step."""
+        batch, n = delta.shape
         done = np.zeros(batch, dtype=bool)
-        diag = np.arange(2 * n)
+        C, use, lo, hi, rel = self.C, self.use, qp.lo, qp.hi, qp.rel
+        diag, rows = np.arange(2 * n), np.arange(batch)
         for _ in range(rounds):
             work = state != 0
             if _some(work):
                 multipliers, P, dp = self._working_set(work, np.where(state < 0, lo, np.where(state > 0, hi, 0.0)))
-                RP, b = R0 @ P, b0 + (R0 @ dp[..., None])[..., 0]
+                RP, b = qp.R0 @ P, qp.b0 + (qp.R0 @ dp[..., None])[..., 0]
             else:  # no working rows (in every batch row): P = I, δ_p = 0 and no multipliers
-                multipliers, P, dp, RP, b = None, self.eye, np.zeros((batch, n), dtype=dt), R0, b0
-            # y = argmin ‖R₀ P y + b₀ + R₀ δ_p‖² + λ‖y‖², by QR of the stacked system
-            Q1, R1 = np.linalg.qr(np.concatenate([RP, lm], 1))
-            rhs = -(Q1.transpose(0, 2, 1) @ np.concatenate([b[..., None], zeros], 1))
-            y = np.linalg.solve(R1, rhs)[..., 0]
+                multipliers, P, dp, RP, b = None, self.eye, np.zeros((batch, n), dtype=delta.dtype), qp.R0, qp.b0
+            y = self._least_squares(qp, RP, b)
             p_ = dp + (P @ y[..., None])[..., 0] - delta  # towards the working set's minimiser
             q = p_ @ C.T
             eps = rel * (1.0 + np.abs(p_).max(1, keepdims=True))
@@ -887,23 +911,105 @@ class _NumpySolver:
             with np.errstate(divide="ignore", invalid="ignore"):
                 ratio = np.where(cand, room / np.maximum(np.abs(q), eps), np.inf)
             block = ratio.argmin(1)
-            alpha = ratio[np.arange(batch), block]
+            alpha = ratio[rows, block]
             blocked = (alpha < 1) & ~done
             alpha = np.where(done, 0.0, np.minimum(alpha, 1.0))[:, None]
             delta, c = delta + alpha * p_, c + alpha * q
             hit = (diag == block[:, None]) & blocked[:, None]
             state = np.where(hit, np.where(q < 0, -1, 1), state)
-            grad = g0 + (H @ delta[..., None])[..., 0]
-            wrong = np.zeros((batch, 2 * n), dtype=dt) if multipliers is None else state * multipliers(grad)  # > 0: wrong sign
-            drop = wrong.argmax(1)
-            worst = wrong[np.arange(batch), drop]
+            grad = qp.g0 + (qp.H @ delta[..., None])[..., 0]
+            wrong = np.zeros((batch, 2 * n), dtype=delta.dtype) if multipliers is None else state * multipliers(grad)
+            drop = wrong.argmax(1)  # (wrong > 0: a wrongly signed multiplier)
+            worst = wrong[rows, drop]
             check = ~blocked & ~done
-            release = check & (worst > release_tol * (1.0 + np.abs(grad).max(1)))
+            release = check & (worst > qp.release_tol * (1.0 + np.abs(grad).max(1)))
             state = np.where((diag == drop[:, None]) & release[:, None], 0, state)
             done = done | (check & ~release)
             if _every(done):
                 break
-        return self.project(U + delta.reshape(U.shape), u_prev) - U
+        return delta
+
+    def _crash(self, qp: "_QP", tol: np.ndarray):
+        """A feasible start near the solution for :meth:`_rounds`: the limits that an interior-point solve of
+        the model finds active (:meth:`_interior_point`), kept independent; from ``δ = 0`` the step moves
+        towards that set's minimiser as far as it stays feasible, and works on the limits of the set at their
+        bound there (all of them where it got there), and on the one that stopped it.
+        Returns ``(state, delta, c)``, ``c = C δ``."""
+        C, use = self.C, self.use
+        batch, n = qp.g0.shape
+        found = self._independent(self._interior_point(qp))
+        _, P, dp = self._working_set(found != 0, np.where(found < 0, qp.lo, np.where(found > 0, qp.hi, 0.0)))
+        y = self._least_squares(qp, qp.R0 @ P, qp.b0 + (qp.R0 @ dp[..., None])[..., 0])
+        delta = dp + (P @ y[..., None])[..., 0]  # the set's minimiser, reached where no other limit is in the way
+        q = delta @ C.T
+        eps = qp.rel * (1.0 + np.abs(delta).max(1, keepdims=True))
+        room = np.maximum(np.where(q < 0, -qp.lo, qp.hi), 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(use & (found == 0) & (np.abs(q) > eps), room / np.maximum(np.abs(q), eps), np.inf)
+        block = ratio.argmin(1)
+        alpha = np.minimum(ratio[np.arange(batch), block], 1.0)[:, None]
+        delta, c = alpha * delta, alpha * q
+        state = np.where((found < 0) & (c <= qp.lo + tol) | (found > 0) & (c >= qp.hi - tol), found, 0)
+        blocked = np.flatnonzero(alpha[:, 0] < 1)
+        state[blocked, block[blocked]] = np.where(q[blocked, block[blocked]] < 0, -1, 1)
+        return self._independent(state), delta, c
+
+    def _least_squares(self, qp: "_QP", RP: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``y = argmin ‖R₀ P y + b‖² + λ‖y‖²`` (B, n) for ``RP = R₀ P``, by QR of the stacked system."""
+        batch, n = b.shape
+        Q1, R1 = np.linalg.qr(np.concatenate([RP, np.broadcast_to(qp.sqrt_damping * self.eye, (batch, n, n))], 1))
+        rhs = -(Q1[:, :n].transpose(0, 2, 1) @ b[..., None])
+        return np.linalg.solve(R1, rhs)[..., 0]
+
+    def _interior_point(self, qp: "_QP", iterations: int = 40) -> np.ndarray:
+        """The limits active at the minimiser of the model ``½δᵀHδ + g₀ᵀδ`` over ``lo ≤ C δ ≤ hi`` (B, 2n; −1 at
+        the lower bound, +1 at the upper one), by a primal–dual interior-point method: Mehrotra's
+        predictor–corrector on ``G δ − h = s ≥ 0`` (the finite bounds of the optimised legs: ``C δ − lo``, then
+        ``hi − C δ``) with multipliers ``z ≥ 0``, from ``δ = 0`` with the slacks and multipliers of its first
+        affine step (at least 1), the steps 0.99 of the way to the boundary. It stops once the duality gap is
+        below ``1e−8`` of the model's scale and the bounds are met to ``1e−9`` (or after ``iterations``). A limit
+        counts as active where its multiplier exceeds its slack; the active-set rounds that follow settle any
+        misjudged one (degenerate limits, where both vanish)."""
+        G, Gt, live = self._inequalities
+        h = np.concatenate([qp.lo, -qp.hi], 1)[:, live]
+        batch, k = h.shape
+        x = np.zeros_like(qp.g0)
+        s, z = np.ones_like(h), np.ones_like(h)
+        gap_tol = 1e-8 * (1.0 + np.abs(qp.g0).max(1) * (1.0 + np.abs(h).max(1)))
+        bound_tol = 1e-9 * (1.0 + np.abs(h).max(1, keepdims=True))
+
+        def length(ds, dz):  # the longest step (≤ 1) keeping s, z ≥ 0
+            d, ratio = np.concatenate([ds, dz], 1), np.ones((batch, 2 * k), dtype=h.dtype)
+            np.divide(np.concatenate([s, z], 1), -d, out=ratio, where=d < 0)
+            return np.minimum(ratio.min(1), 1.0)[:, None]
+
+        for it in range(iterations):
+            rd = (qp.H @ x[..., None])[..., 0] + qp.g0 - z @ G  # dual residual
+            rp = x @ Gt - s - h  # primal residual
+            gap = np.einsum("bi,bi->b", s, z)
+            if it and _every(gap <= gap_tol) and _every(np.abs(rp) <= bound_tol):
+                break
+            K = np.linalg.inv(qp.H + (Gt * (z / s)[:, None, :]) @ G)
+
+            def direction(rc):  # the Newton step for the complementarity residual rc = S Z e − target
+                dx = (K @ (-rd - ((rc + z * rp) / s) @ G)[..., None])[..., 0]
+                ds = dx @ Gt + rp
+                return dx, ds, -(rc + z * ds) / s
+
+            sz = s * z
+            dx, ds, dz = direction(sz)  # the affine predictor
+            if it == 0:
+                s, z = np.maximum(1.0, np.abs(s + ds)), np.maximum(1.0, np.abs(z + dz))
+                continue
+            a = length(ds, dz)
+            mu = gap / k
+            sigma = (np.einsum("bi,bi->b", s + a * ds, z + a * dz) / k / np.maximum(mu, 1e-300)) ** 3
+            dx, ds, dz = direction(sz + ds * dz - (sigma * mu)[:, None])  # the centred corrector
+            a = 0.99 * length(ds, dz)
+            x, s, z = x + a * dx, s + a * ds, z + a * dz
+        active = np.zeros((batch, live.size), dtype=np.int64)
+        active[:, live] = z > s
+        return active[:, live.size // 2 :] - active[:, : live.size // 2]
 
     def _step_bounds(self, Uf: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Bounds ``lo ≤ 0 ≤ hi`` (B, 2n) of ``C δ`` at the plan ``Uf (B, n)``: the rates' room about
@@ -916,15 +1022,15 @@ class _NumpySolver:
         at[:, n:] = Uf
         return np.minimum(self.lower - at, 0.0), np.maximum(self.upper - at, 0.0)
 
-    def _initial_working_set(self, lo, hi, tol, slope) -> np.ndarray:
-        """The working set at ``δ = 0`` (state −1: at the lower bound, +1: at the upper one, 0: off), (B, 2n):
-        the limits within ``tol`` of a bound that the steepest descent ``−slope`` pushes against, kept
-        linearly independent (:meth:`NMPCProblem._active_set_step`)."""
-        use, n = self.use, lo.shape[1] // 2
-        state = np.where(use & (lo >= -tol) & (slope > 0), -1, 0)
-        state = np.where(use & (hi <= tol) & (lo < -tol) & (slope < 0), 1, state)
-        grounded = np.ones((lo.shape[0], 6), dtype=bool)
-        for j in range(n // 6 if _some(state) else 0):  # (nothing to keep independent when nothing works)
+    @staticmethod
+    def _independent(state: np.ndarray) -> np.ndarray:
+        """``state`` (B, 2n) without the working rows that would make it linearly dependent: on a leg, working
+        rows form a graph on ``ground, 0 … H_u−1`` (rate row ``j`` joins ``j−1`` and ``j``, box row ``j`` the
+        ground and ``j``); a box row is dropped where rate and box rows already tie its sample to the ground."""
+        n = state.shape[1] // 2
+        state = state.copy()
+        grounded = np.ones((state.shape[0], 6), dtype=bool)
+        for j in range(n // 6):
             rate, box = slice(6 * j, 6 * j + 6), slice(n + 6 * j, n + 6 * j + 6)
             grounded = grounded & (state[:, rate] != 0)
             state[:, box] = np.where(grounded, 0, state[:, box])
@@ -958,14 +1064,13 @@ class _NumpySolver:
 
         return multipliers, P, dp
 
-    def _free_step(self, H, g0, lo, hi, rel):
-        """``δ = −H⁻¹g₀``, the damped Gauss–Newton step with no limit working, if no limit blocks it in any
-        batch row (then it is the active-set solve's first and last round); else None."""
-        delta = -np.linalg.solve(H, g0[..., None])[..., 0]
+    def _blocks(self, delta, lo, hi, rel) -> bool:
+        """Whether a limit blocks the step ``delta`` (B, n) from ``δ = 0`` in some batch row: ``C δ`` beyond
+        ``[lo, hi]`` on an optimised leg, by more than the blocking tolerance."""
         q = delta @ self.C.T
         eps = rel * (1.0 + np.abs(delta).max(1, keepdims=True))
         beyond = (q < lo) | (q > hi)  # (lo ≤ 0 ≤ hi: the room towards q's side is less than |q|)
-        return None if _some(beyond & (np.abs(q) > eps) & self.use) else delta
+        return _some(beyond & (np.abs(q) > eps) & self.use)
 
     def gauss_newton(self, U, R, u_prev):
         p = self.problem
