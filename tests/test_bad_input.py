@@ -59,6 +59,7 @@ CLIS: dict[str, Callable[[list[str]], int]] = {
     "evaluate": evaluate.main,
     "bench_plant": _bench("bench_plant").main,
     "bench_train": _bench("bench_train").main,
+    "bench_closed_loop": _bench("bench_closed_loop").main,
     "dataset_consistency": _bench("dataset_consistency").main,
 }
 
@@ -462,6 +463,13 @@ CASES: dict[str, Case] = {
     "evaluate_out_is_a_file": Case("evaluate", E("--checkpoints", "{d}/zoo_ok", "--out", "{d}/tiny.h5"),
                                    ["--out '{d}/tiny.h5': is a file, not a directory"]),
     # ------------------------------------------------------------ bench scripts
+    "bench_closed_loop_repeats_zero": Case("bench_closed_loop", ["--repeats", "0"],
+                                           ["argument --repeats: must be a positive int, got '0'"]),
+    "bench_closed_loop_checkpoint_missing": Case("bench_closed_loop", ["--checkpoint", "{d}/none.pt"],
+                                                 ["checkpoint '{d}/none.pt' not found"]),
+    "bench_closed_loop_controller_unknown": Case("bench_closed_loop", ["--checkpoint", "{d}/run", "--data", "{d}/tiny.h5",
+                                                                       "--controller", "nope"],
+                                                 ["--controller 'nope' is not built on {d}/run; choose from"]),
     "bench_plant_threads_zero": Case("bench_plant", ["--threads", "0"], ["argument --threads: must be a positive int, got '0'"]),
     "bench_plant_dt_zero": Case("bench_plant", ["--dt", "0"], ["argument --dt: must be a positive float, got '0'"]),
     "bench_plant_dt_negative": Case("bench_plant", ["--dt", "-0.01"], ["argument --dt: must be a positive float, got '-0.01'"]),
