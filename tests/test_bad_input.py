@@ -41,6 +41,7 @@ from hcdrnn.errors import (
 from hcdrnn.plant.params import default_params
 from hcdrnn.train import load_checkpoint, load_toml, resolve_config
 from hcdrnn.train.checkpoint import CheckpointError, check_resumable
+from hcdrnn.train.sweep import expand_trials, load_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "errors.md"
@@ -178,6 +179,9 @@ def env(tmp_path_factory) -> Path:
         "model_range": "[model]\nhp = 0\n", "model_name": "model_name = 3\n", "epochs_zero": "[train]\nepochs = 0\n",
     }.items():
         (d / f"{name}.toml").write_text(text)
+    for name, values in {"zero": "[1, 0]", "not_an_int": '[1, "x"]'}.items():
+        (d / f"sweep_epochs_{name}.toml").write_text(
+            f'model_name = "predictor_array"\n[sweep]\n[sweep.parameters]\n"train.epochs" = {values}\n')
 
     # checkpoints
     pt = ckpt_file.read_bytes()
@@ -200,6 +204,7 @@ def env(tmp_path_factory) -> Path:
     _variant(ckpt, d / "optimizer.pt", optimizer={"state": {}, "param_groups": []})
     _variant(ckpt, d / "annealer.pt", annealer={"last_a": ckpt["annealer"]["last_a"]})
     _variant(ckpt, d / "rng.pt", rng={"torch": torch.zeros(3, dtype=torch.uint8)})
+    _variant(ckpt, d / "epoch3.pt", epoch=3)  # ahead of its config's epochs = 1
     _variant(ckpt, d / "n_outputs.pt", config={**ckpt["config"], "model": {**ckpt["config"]["model"], "n_outputs": 3}})
     _zoo(d, "zoo_ok", ckpt_file)
     (d / "zoo_drnn" / "drnn").mkdir(parents=True)
@@ -244,6 +249,15 @@ def _ckpt(name: str):
 
 def _resumable(name: str):
     return lambda d: check_resumable(load_checkpoint(d / name), f"checkpoint {str(d / name)!r}")
+
+
+def S(name: str) -> list[str]:
+    """train.py --sweep arguments for the sweep file ``name`` with the tiny dataset."""
+    return ["--sweep", f"{{d}}/{name}", "--data", "{d}/tiny.h5", "--out", "{d}/sweep_out", "--no-progress"]
+
+
+def _trials(name: str):
+    return lambda d: expand_trials(load_sweep(d / name))
 
 
 def _toml_then_resolve(name: str):
@@ -375,6 +389,13 @@ CASES: dict[str, Case] = {
                                   ["argument --epochs: invalid int value: 'many'"]),
     "train_epochs_zero": Case("train", T("--model", "predictor_array", "--epochs", "0"), [NO_EPOCHS]),
     "config_epochs_zero": Case("train", T("--model", "predictor_array", "--config", "{d}/epochs_zero.toml"), [NO_EPOCHS]),
+    "sweep_epochs_zero": Case("train", S("sweep_epochs_zero.toml"),
+                              [("sweep '{d}/sweep_epochs_zero.toml', trial epochs=0_seed0: train.epochs must be >= 1: "
+                                "0 epochs train nothing")], _trials("sweep_epochs_zero.toml"), ConfigError),
+    "sweep_epochs_not_an_int": Case("train", S("sweep_epochs_not_an_int.toml"),
+                                    [("sweep '{d}/sweep_epochs_not_an_int.toml', trial epochs=x_seed0: "
+                                      "TrainConfig.epochs must be int, got str 'x'")], _trials("sweep_epochs_not_an_int.toml"),
+                                    ConfigError),
     "train_out_is_a_file": Case("train", T("--model", "predictor_array", "--out", "{d}/tiny.h5"),
                                 ["--out '{d}/tiny.h5': is a file, not a directory"]),
     "train_logdir_parent_is_a_file": Case("train", T("--model", "predictor_array", "--logdir", "{d}/tiny.h5/tb"),
@@ -428,6 +449,13 @@ CASES: dict[str, Case] = {
     "resume_rng_state_wrong": Case("train", T("--resume", "{d}/rng.pt"),
                                    ["checkpoint '{d}/rng.pt': rng['torch']: has shape (3,), torch.get_rng_state() ("],
                                    _resumable("rng.pt"), CheckpointError),
+    "resume_epochs_below_checkpoint": Case("train", T("--resume", "{d}/epoch3.pt", "--epochs", "2"),
+                                           [("--epochs 2 is below the checkpoint's epoch 3: a resumed run cannot train "
+                                             "fewer epochs than it has; pass --epochs > 3 to continue")]),
+    "resume_config_epochs_below_checkpoint": Case("train", T("--resume", "{d}/epoch3.pt"),
+                                                  [("the checkpoint's [train] epochs 1 is below the checkpoint's epoch 3: "
+                                                    "a resumed run cannot train fewer epochs than it has; pass --epochs > 3 "
+                                                    "to continue")]),
     "resume_other_dataset": Case("train", T("--resume", "{d}/fingerprint.pt", "--epochs", "2"),
                                  ["--resume: the checkpoint was trained on another dataset (fingerprints differ)"]),
     "evaluate_data_missing": Case("evaluate", E("--checkpoints", "{d}/zoo_ok", "--data", "{d}/none.h5"), ["{d}/none.h5: no such file"]),
@@ -523,6 +551,27 @@ def test_every_case_is_documented_and_every_documented_case_is_tested():
     documented = [r for r in rows if not r.startswith("test_")]  # the fuzz table names its properties
     assert len(documented) == len(set(documented)), "duplicate ids in docs/errors.md"
     assert sorted(documented) == sorted(CASES)
+
+
+def _tree(root: Path) -> dict[str, tuple[bytes | None, int]]:
+    """Every file (its bytes) and directory under ``root``, with its mtime."""
+    return {str(p.relative_to(root)): (p.read_bytes() if p.is_file() else None, p.stat().st_mtime_ns)
+            for p in sorted(root.rglob("*"))}
+
+
+@pytest.mark.parametrize("epochs", [[], ["--epochs", "1"]], ids=["checkpoint_epochs", "cli_epochs"])
+def test_resume_of_a_finished_run_trains_nothing_and_writes_nothing(env, tmp_path, monkeypatch, capsys, epochs):
+    """``--resume last.pt`` at its config's last epoch: one stdout line, exit 0, and the run directory
+    (config, checkpoints, events) and the default ``--logdir`` place are left byte for byte as they were."""
+    shutil.copytree(env / "run", tmp_path / "run")
+    monkeypatch.chdir(tmp_path)  # the default --logdir, runs/run, would land here
+    before = _tree(tmp_path)
+    assert {"run/config.json", "run/last.pt", "run/best.pt"} <= set(before) and any("tfevents" in f for f in before)
+    capsys.readouterr()
+    rc = train.main(["--data", str(env / "tiny.h5"), "--resume", "run/last.pt", "--no-progress", *epochs])
+    out, err = capsys.readouterr()
+    assert (rc, out, err) == (0, "nothing to train: run/last.pt is already at epoch 1 of 1\n", "")
+    assert _tree(tmp_path) == before
 
 
 def test_missing_trajectory_is_also_a_key_error(env):

@@ -4,6 +4,7 @@ a failing trial is reported while the others finish, and bad sweep files fail be
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pandas as pd
@@ -137,6 +138,26 @@ def test_bad_sweeps_fail_before_training(data_file, tmp_path, capsys):
     assert not out.exists()  # nothing ran
     with pytest.raises(ConfigError, match="samples"):
         load_sweep(sweep_file(tmp_path, TINY.format(epochs=1).replace('"grid"', '"random"')))
+
+
+@pytest.mark.parametrize(("epochs", "swept", "message"), [
+    ("0", True, "trial hidden=2_epochs=0_seed0: train.epochs must be >= 1: 0 epochs train nothing"),
+    ("-1", True, "TrainConfig.epochs must be >= 0, got -1"),
+    ('"x"', True, "trial hidden=2_epochs=x_seed0: TrainConfig.epochs must be int, got str 'x'"),
+    ("1.5", True, "trial hidden=2_epochs=1.5_seed0: TrainConfig.epochs must be int, got float 1.5"),
+    ("0", False, "trial hidden=2_seed0: train.epochs must be >= 1: 0 epochs train nothing"),
+])
+def test_sweep_of_a_trial_without_epochs_fails_before_training(data_file, tmp_path, capsys, epochs, swept, message):
+    """Every trial must train a positive integer number of epochs (as a single run must), swept or from
+    the base [train]; the first that does not stops the sweep, with exit 2, before any trial runs."""
+    text = (TINY.format(epochs=1) + f'"train.epochs" = [1, {epochs}]\n') if swept else TINY.format(epochs=epochs)
+    path, out = sweep_file(tmp_path, text), tmp_path / "out"
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        expand_trials(load_sweep(path))
+    rc = train.main(["--sweep", str(path), "--data", str(data_file), "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and message in err[0], err
+    assert not out.exists()  # nothing ran
 
 
 def test_random_sweep_is_reproducible_and_table1_expands(tmp_path):

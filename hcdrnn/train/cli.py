@@ -6,8 +6,10 @@
     hcdrnn-train --sweep configs/sweeps/table1.toml [--backend local|ray] [--ray-address ADDR]
                  [--max-concurrent N] [--data data/stewart.h5] [--out sweeps/NAME]
 
-A bad input (an unknown model, a bad config value, fewer than one epoch, an output directory that
-cannot be written) exits with status 2 and one ``error:`` line before anything is trained.
+A bad input (an unknown model, a bad config value, fewer than one epoch, fewer epochs than the
+checkpoint resumed has, an output directory that cannot be written) exits with status 2 and one
+``error:`` line before anything is trained. Resuming a checkpoint that already has its epochs prints
+``nothing to train: …`` and exits 0 without writing any file.
 """
 
 from __future__ import annotations
@@ -71,10 +73,14 @@ def model_choice(model: str | None, file_cfg: dict[str, Any]) -> str | None:
     return file_name if file_name is not None else "predictor_array"
 
 
-def _check_epochs(config: dict[str, Any]) -> None:
-    epochs = config["train"]["epochs"]
-    if epochs < 1:
-        raise ConfigError(f"--epochs (or [train] epochs) must be >= 1: {epochs} epochs train nothing")
+def _resume_is_complete(config: dict[str, Any], resume: dict[str, Any], option: str) -> bool:
+    """Whether the checkpoint ``resume`` already has the resolved ``config``'s epochs (nothing to train);
+    :class:`ConfigError` when it has more (``option`` names where the epochs came from)."""
+    epochs, done = config["train"]["epochs"], int(resume["epoch"])
+    if epochs < done:
+        raise ConfigError(f"{option} {epochs} is below the checkpoint's epoch {done}: a resumed run cannot train "
+                          f"fewer epochs than it has; pass --epochs > {done} to continue")
+    return epochs == done
 
 
 def sweep_main(args: argparse.Namespace) -> int:
@@ -100,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     args = get_args_parser().parse_args(argv)
     from hcdrnn.data import load_dataset
     from hcdrnn.train import load_checkpoint, load_toml, resolve_config, run_training, write_config
+    from hcdrnn.train.config import check_epochs
 
     limit_threads(1)  # torch and NumPy's BLAS: many small ops, one thread is faster
     if args.sweep is None and args.data is None:
@@ -137,7 +144,12 @@ def main(argv: list[str] | None = None) -> int:
             member = args.model if args.model in list_models(kind="network") else None
             # a member's run goes beside the shipped zoo, never over it (checkpoints/hcdrnn is the zoo's)
             default_out = Path("checkpoints") / (model_name if member is None else f"{model_name}_{member}")
-        _check_epochs(config)
+        check_epochs(config)
+        if resume is not None:
+            option = "--epochs" if args.epochs is not None else "the checkpoint's [train] epochs"
+            if _resume_is_complete(config, resume, option):  # before any file is written: nothing changes
+                print(f"nothing to train: {args.resume} is already at epoch {resume['epoch']} of {config['train']['epochs']}")
+                return 0
         out = Path(args.out) if args.out is not None else default_out
         logdir = Path(args.logdir) if args.logdir is not None else Path("runs") / out.name
         check_output_dir(out, "--out")

@@ -21,7 +21,7 @@ from hcdrnn.fileio import read_toml, write_text
 from hcdrnn.models import build_model, list_models
 from hcdrnn.models.registry import ModelConfig
 
-__all__ = ["TrainConfig", "load_toml", "resolve_config", "write_config"]
+__all__ = ["TrainConfig", "check_epochs", "load_toml", "resolve_config", "write_config"]
 
 
 @dataclass(kw_only=True)
@@ -148,6 +148,14 @@ def resolve_config(
         raise ConfigError(f"unknown config keys {unknown} in [train]; valid keys: {sorted(valid)}")
     train = TrainConfig(**train_kw)
     return {"model_name": model_name, "model": model.config.to_dict(), "train": train.to_dict()}
+
+
+def check_epochs(config: dict[str, Any], name: str = "--epochs (or [train] epochs)") -> None:
+    """A run must train at least one epoch: :class:`ConfigError` naming ``name`` for the resolved
+    ``config``'s ``epochs = 0`` (``TrainConfig`` itself refuses negative and non-integer ones)."""
+    epochs = config["train"]["epochs"]
+    if epochs < 1:
+        raise ConfigError(f"{name} must be >= 1: {epochs} epochs train nothing")
 
 
 def write_config(config: dict[str, Any], out_dir: str | os.PathLike) -> Path:

@@ -17,7 +17,8 @@ A sweep file is a run config (``model_name``, ``[model]``, ``[train]`` as in ``c
 Keys are dotted config paths: ``model.<PredictorArrayConfig field>``,
 ``model.member_options.<member config field>`` or ``train.<TrainConfig field>`` (``train.seed`` is
 set by ``seeds``). Everything is validated before any training starts: the sweep table, the keys,
-and the resolved config of every trial (:func:`~hcdrnn.train.resolve_config`).
+and the resolved config of every trial (:func:`~hcdrnn.train.resolve_config`, and ``train.epochs
+>= 1`` as for a single run).
 
 **Outputs** (``OUT``, default ``sweeps/<file stem>``): ``trials/<id>/`` per trial (``config.json``,
 ``last.pt``, ``best.pt`` from :func:`~hcdrnn.train.run_training`, and ``metrics.json``, the trial's
@@ -71,7 +72,7 @@ from hcdrnn.fileio import read_toml
 from hcdrnn.models import list_models
 from hcdrnn.models.registry import get_model_config_class, get_model_defaults
 from hcdrnn.parallel import limit_threads
-from hcdrnn.train.config import TrainConfig, load_toml, resolve_config
+from hcdrnn.train.config import TrainConfig, check_epochs, load_toml, resolve_config
 
 __all__ = ["SWEEP_KEYS", "SweepSpec", "Trial", "expand_trials", "finished_row", "load_sweep", "run_sweep", "run_trial"]
 
@@ -303,7 +304,7 @@ def _apply(base: dict[str, dict[str, Any]], params: dict[str, Any], seed: int) -
 
 def expand_trials(spec: SweepSpec) -> list[Trial]:
     """Every trial of the sweep, parameter sets in file order times seeds; each config resolved and
-    validated (:class:`ConfigError` naming the trial on the first invalid one)."""
+    validated, at least one epoch included (:class:`ConfigError` naming the trial on the first invalid one)."""
     names = _short_names(list(spec.parameters))
     trials, ids = [], set()
     for params in _param_sets(spec):
@@ -314,6 +315,7 @@ def expand_trials(spec: SweepSpec) -> list[Trial]:
             ids.add(tid)
             try:
                 config = resolve_config(spec.model_name, _apply(spec.base, params, seed))
+                check_epochs(config, "train.epochs")
             except ConfigError as exc:
                 raise ConfigError(f"sweep {str(spec.path)!r}, trial {tid}: {exc}") from None
             trials.append(Trial(tid, params, seed, config))
