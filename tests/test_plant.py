@@ -546,8 +546,29 @@ def test_numpy_path_is_skipped_where_a_gradient_is_needed(plant):
     assert torch.allclose(jvp, fd, rtol=1e-5, atol=1e-6) and torch.allclose(dual_out, jvp, rtol=1e-12, atol=1e-12)
 
 
+def test_unrolled_cholesky_solve_equals_lapack(plant):
+    """The compiled path's SPD solve: the plant's task mass matrices and random SPD ones of other sizes, against
+    ``torch.linalg.solve``; a matrix that is not positive definite gives NaN, not a number."""
+    from hcdrnn.plant.dynamics import task_mass_matrix
+    from hcdrnn.plant.ops import cholesky_solve_unrolled
+
+    g = torch.Generator().manual_seed(11)
+    q = random_states(64, seed=11)[0]
+    cases = [task_mass_matrix(q, plant)]
+    for n in (1, 3, 6):
+        X = torch.randn(32, n, n, generator=g, dtype=torch.float64)
+        cases.append(X @ X.transpose(1, 2) + 0.1 * torch.eye(n, dtype=torch.float64))
+    for A in cases:
+        b = torch.randn(A.shape[:-1], generator=g, dtype=torch.float64)
+        ref = torch.linalg.solve(A, b)
+        assert torch.allclose(cholesky_solve_unrolled(A, b), ref, rtol=1e-12, atol=1e-12 * float(ref.abs().max()))
+    indefinite = torch.diag(torch.tensor([1.0, -1.0, 2.0], dtype=torch.float64))[None]
+    assert cholesky_solve_unrolled(indefinite, torch.ones(1, 3, dtype=torch.float64)).isnan().any()
+
+
 def test_compiled_dynamics_trace_the_torch_path(plant):
-    """Under ``torch.compile`` the dynamics trace torch (no NumPy views of fake tensors) in one graph."""
+    """Under ``torch.compile`` the dynamics trace torch (no NumPy views of fake tensors) in one graph; the mass
+    matrix is solved there by the unrolled Cholesky factorisation, equal to the eager LU solve to rounding."""
     torch._dynamo.reset()
     q, qd, f = random_states(4, seed=6)
     fn = torch.compile(lambda a, b, c: forward_dynamics(a, b, c, plant), backend="eager", fullgraph=True)

@@ -254,7 +254,7 @@ def _forward_rows(posed: tuple, qd, load, pt: PlantTensors):
     # With p̈ = 0 and η̈ = 0 (so α = Ė η̇): M_x [p̈; α − Ė η̇] = J_xᵀ (F + d) − w0.
     w0 = _wrench(geo, pt, *_platform_motion(geo, qd))  # (6, B)
     rhs = _contract(jcols, load[None], 1) - w0
-    acc = xp.solve(_task_mass_matrix(geo, pt, jcols), rhs.T)
+    acc = xp.solve_spd(_task_mass_matrix(geo, pt, jcols), rhs.T)
     return xp.cat((acc[:, :3].T, _euler_accel_rows(geo, acc[:, 3:].T)))
 
 

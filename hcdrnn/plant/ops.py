@@ -40,6 +40,16 @@ class _TorchOps:
     solve = staticmethod(torch.linalg.solve)
 
     @staticmethod
+    def solve_spd(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """``A⁻¹ b`` for symmetric positive definite ``A`` (B, n, n) and ``b`` (B, n): ``torch.linalg.solve``
+        (LU), except under ``torch.compile``, where an unrolled Cholesky factorisation and substitution
+        (:func:`cholesky_solve_unrolled`) fuse with the rest of the graph instead of calling LAPACK once per
+        matrix. The two agree to rounding (a few 1e−16 relative on the plant's mass matrices)."""
+        if torch.compiler.is_compiling():
+            return cholesky_solve_unrolled(A, b)
+        return torch.linalg.solve(A, b)
+
+    @staticmethod
     def sum(x: torch.Tensor, dim: int, keepdim: bool = False) -> torch.Tensor:
         return x.sum(dim, keepdim=keepdim)
 
@@ -71,6 +81,38 @@ class _TorchOps:
         return cls._eyes[key]
 
 
+def cholesky_solve_unrolled(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``A⁻¹ b`` (B, n) for symmetric positive definite ``A`` (B, n, n) by ``A = L Lᵀ``, written entry by entry
+    as elementwise operations over the batch (for small ``n``: one fused loop under ``torch.compile``).
+    A matrix that is not positive definite gives NaN (the square root of a negative pivot)."""
+    n = A.shape[-1]
+    L = [[A[..., i, j] for j in range(n)] for i in range(n)]  # overwritten by the factor, column by column
+    inv = []
+    for j in range(n):
+        pivot = L[j][j]
+        for k in range(j):
+            pivot = pivot - L[j][k] * L[j][k]
+        inv.append(1.0 / torch.sqrt(pivot))
+        for i in range(j + 1, n):
+            entry = L[i][j]
+            for k in range(j):
+                entry = entry - L[i][k] * L[j][k]
+            L[i][j] = entry * inv[j]
+    y: list[torch.Tensor] = []
+    for i in range(n):  # L y = b
+        entry = b[..., i]
+        for k in range(i):
+            entry = entry - L[i][k] * y[k]
+        y.append(entry * inv[i])
+    x: list[torch.Tensor | None] = [None] * n
+    for i in reversed(range(n)):  # Lᵀ x = y
+        entry = y[i]
+        for k in range(i + 1, n):
+            entry = entry - L[k][i] * x[k]
+        x[i] = entry * inv[i]
+    return torch.stack(x, -1)
+
+
 def _by_torch(fn):
     """``fn`` of torch applied to NumPy arrays (its array arguments, on their memory)."""
     return lambda *args, **kwargs: fn(*(torch.from_numpy(a) if isinstance(a, np.ndarray) else a for a in args),
@@ -88,6 +130,7 @@ class _NumpyOps:
     sum = staticmethod(_by_torch(_TorchOps.sum))
     matmul = staticmethod(_by_torch(torch.matmul))
     solve = staticmethod(_by_torch(torch.linalg.solve))
+    solve_spd = solve  # (never compiled: torch.compile traces the torch path)
     _eye = np.eye(3, dtype=bool)[:, :, None]
     _indices: dict = {}
 
