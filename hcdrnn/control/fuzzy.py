@@ -16,19 +16,24 @@ model; on data from a linear system every rule then recovers that system and the
 :meth:`TSFuzzyModel.predict` runs the model recursively over a horizon on planned forces, in pure
 torch, so an NMPC can differentiate the predictions with respect to the plan. Its call follows the
 predictor convention of :class:`~hcdrnn.models.array.PredictorArray` (``pose_hist`` ends at ``y(t)``,
-``force_hist`` at ``u(t−1)``, ``U = [u(t) … u(t+H_p−1)]``).
+``force_hist`` at ``u(t−1)``, ``U = [u(t) … u(t+H_p−1)]``). :meth:`TSFuzzyModel.linearisation` gives
+the same predictions and their Jacobian in NumPy by forward sensitivities
+(:class:`~hcdrnn.control.sensitivity.FuzzyLinearisation`), the fuzzy NMPC's fast path.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from hcdrnn.control.sensitivity import FuzzyLinearisation, cached, context_key
 from hcdrnn.errors import ConfigError
 from hcdrnn.shapes import broadcast_shapes
 
@@ -117,10 +122,7 @@ class TSFuzzyModel(nn.Module):
         U : (..., H_p, n_f) planned forces ``u(t) … u(t+H_p−1)``; the result is differentiable in U.
         """
         cfg = self.config
-        if pose_hist.shape[-2] < cfg.n_y or pose_hist.shape[-1] != cfg.n_out:
-            raise ConfigError(f"pose_hist must be (..., >= {cfg.n_y}, {cfg.n_out}), got {tuple(pose_hist.shape)}")
-        if force_hist.shape[-2] < cfg.n_u - 1 or force_hist.shape[-1] != cfg.n_f:
-            raise ConfigError(f"force_hist must be (..., >= {cfg.n_u - 1}, {cfg.n_f}), got {tuple(force_hist.shape)}")
+        self._check_histories(pose_hist, force_hist)
         if U.ndim < 2 or U.shape[-1] != cfg.n_f:
             raise ConfigError(f"U must be (..., H_p, {cfg.n_f}), got {tuple(U.shape)}")
         dtype = self.theta.dtype
@@ -142,6 +144,29 @@ class TSFuzzyModel(nn.Module):
         return torch.stack(out, dim=-2)
 
     forward = predict
+
+    def linearisation(self, pose_hist: Tensor, force_hist: Tensor) -> Callable[..., tuple[np.ndarray, Any]]:
+        """:meth:`predict` and its Jacobian in NumPy, bound to the histories (as for :meth:`predict`):
+        ``evaluate(U, seed=None)`` with NumPy ``U (..., H_p, n_f)`` gives ``Ŷ (..., H_p, n_out)`` and, given
+        ``seed`` (H_p·n_f, n), ``n`` directions of ``U`` (the NMPC's ``∂U/∂`` decision variables),
+        ``∂Ŷ/∂U · seed (..., H_p·n_out, n)`` (else None), by forward sensitivities
+        (:class:`~hcdrnn.control.sensitivity.FuzzyLinearisation`; the NMPC's fast path). The NumPy copies
+        of the buffers are rebuilt when a buffer is modified in place."""
+        self._check_histories(pose_hist, force_hist)
+        lin = cached(self, context_key(list(self.buffers())), lambda: FuzzyLinearisation(self), slot="_linearisation")
+        return functools.partial(lin, lin.context(pose_hist, force_hist))
+
+    def linearise(self, pose_hist: Tensor, force_hist: Tensor, U: np.ndarray,
+                  seed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(Ŷ, ∂Ŷ/∂U · seed)`` of :meth:`linearisation` at one plan ``U``."""
+        return self.linearisation(pose_hist, force_hist)(U, seed)
+
+    def _check_histories(self, pose_hist: Tensor, force_hist: Tensor) -> None:
+        cfg = self.config
+        if pose_hist.shape[-2] < cfg.n_y or pose_hist.shape[-1] != cfg.n_out:
+            raise ConfigError(f"pose_hist must be (..., >= {cfg.n_y}, {cfg.n_out}), got {tuple(pose_hist.shape)}")
+        if force_hist.shape[-2] < cfg.n_u - 1 or force_hist.shape[-1] != cfg.n_f:
+            raise ConfigError(f"force_hist must be (..., >= {cfg.n_u - 1}, {cfg.n_f}), got {tuple(force_hist.shape)}")
 
     def one_step_trajectory(self, pose: Tensor, forces: Tensor) -> tuple[Tensor, Tensor]:
         """One-step predictions along a recorded trajectory: ``(ŷ(t+1), y(t+1))``, each (W, n_out)."""

@@ -22,11 +22,12 @@ forces in N.
 **Jacobian** ``∂Ŷ/∂U`` ``(B, H_p·6, H_u·6)``. The solvers take ``Ŷ`` and ``∂Ŷ/∂U`` (and the line
 search's predictions) from :meth:`NMPCProblem.linearise`: by default (``fast=True``) the predictor's
 fast path, an explicit forward-sensitivity recursion in NumPy (:mod:`hcdrnn.control.sensitivity`;
-the arrays with DRNN, HCDRNN, MLP or GRU members in either state mode, the ARX model, and the
-oracle's plant through its RK4 rollout), equal to autograd to rounding (``tests/test_sensitivity.py``,
-``tests/test_oracle_sensitivity.py``: 1e−10). Predictors without one (the TS fuzzy model's
-:class:`~hcdrnn.control.predictors.HistoryModelPredictor`, other member types) and ``fast=False`` use
-the reference, reverse-mode autograd through the predictor: one forward
+the arrays with DRNN, HCDRNN, MLP or GRU members in either state mode, the ARX model, the TS fuzzy
+model through :class:`~hcdrnn.control.predictors.HistoryModelPredictor`, and the oracle's plant through
+its RK4 rollout), equal to autograd to rounding (``tests/test_sensitivity.py``,
+``tests/test_fuzzy_sensitivity.py``, ``tests/test_oracle_sensitivity.py``: 1e−10). Predictors without
+one (other member types, a history model without ``linearisation``) and ``fast=False`` use the
+reference, reverse-mode autograd through the predictor: one forward
 and one backward pass on ``U`` replicated once per output (:meth:`NMPCProblem.jacobian`). It relies
 on batch rows being independent and on predictors broadcasting extra leading axes.
 

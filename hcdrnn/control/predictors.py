@@ -19,7 +19,8 @@ Adapters:
 * :class:`LinearPredictor`: an ARX model linear in past poses and forces, fitted by :func:`fit_arx`
   (so "linear MPC on an ARX model" is the same NMPC on this predictor);
 * :class:`HistoryModelPredictor`: any stateless model ``f(pose_hist, force_hist, U) -> Ŷ`` with the
-  array's index convention, e.g. the TS fuzzy model of :mod:`hcdrnn.control.fuzzy` (fuzzy NMPC).
+  array's index convention, e.g. the TS fuzzy model of :mod:`hcdrnn.control.fuzzy` (fuzzy NMPC), with
+  the model's own fast path where it has one.
 
 Every predictor assumes batch rows are independent (row ``b`` of ``Ŷ`` depends only on row ``b`` of
 ``U``); the NMPC's batched Jacobian relies on it.
@@ -482,11 +483,24 @@ class HistoryModelPredictor(_HistoryPredictor):
 
     ``pose_hist (B, n_y, 6)`` ends at ``y(t)``, ``force_hist (B, n_u−1, 6)`` at ``u(t−1)``, as for
     :meth:`~hcdrnn.models.PredictorArray.step`; the model must broadcast extra leading axes of ``U``.
+    A model with ``linearisation(pose_hist, force_hist)`` (the NumPy ``evaluate(forces, seed)`` of the
+    predictor protocol, bound to the histories), as :class:`~hcdrnn.control.fuzzy.TSFuzzyModel`, gives
+    the predictor the NMPC's fast path; any other model has none (autograd through ``model``).
     """
 
     def __init__(self, model: Any, hp: int = 3, n_u: int = 3, n_y: int = 2, dtype: torch.dtype = torch.float64) -> None:
         self.model = model
         super().__init__(hp, n_u, n_y, dtype)
+
+    def linearise(self, forces: np.ndarray, seed: np.ndarray | None = None) -> tuple[np.ndarray, Any] | None:
+        """``Ŷ`` and ``∂Ŷ/∂F · seed`` from the model's ``linearisation`` at the current context; None without one."""
+        evaluate = self.linearisation()
+        return None if evaluate is None else evaluate(forces, seed)
+
+    def linearisation(self) -> Callable[..., tuple[np.ndarray, Any]] | None:
+        """:meth:`linearise` bound to the current context (one NMPC solve); None for a model without a fast path."""
+        bind = getattr(self.model, "linearisation", None)
+        return None if bind is None else bind(self.pose_hist, self.force_hist)
 
     def observe(self, measurement: Measurement, last_force: Tensor) -> None:
         self._push(measurement, last_force)

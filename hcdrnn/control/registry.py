@@ -332,7 +332,7 @@ register_controller(ControllerSpec(
     description="linear MPC on a least-squares ARX model of the training split"))
 register_controller(ControllerSpec(
     "fuzzy_nmpc", "Fuzzy NMPC (TS)",
-    _nmpc(lambda res, hp: HistoryModelPredictor(res.fuzzy.predict, hp=hp, n_u=res.fuzzy.config.n_u,
+    _nmpc(lambda res, hp: HistoryModelPredictor(res.fuzzy, hp=hp, n_u=res.fuzzy.config.n_u,
                                                 n_y=res.fuzzy.config.n_y)),
     needs_dataset=True, nmpc=True, horizons=LEARNED_HORIZONS, prehistory=True, cost=100.0,
     description="NMPC on a Takagi–Sugeno fuzzy model of the training split"))

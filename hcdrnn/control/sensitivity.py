@@ -27,6 +27,10 @@ HCDRNN, MLP, GRU; any other member has no fast path (the predictor falls back to
 **ARX** (:class:`AffineMap`): ``Ŷ`` is affine in the history and the planned forces; the maps are
 probed once from the predictor's own ``predict``, so ``∂Ŷ/∂U`` is a constant matrix.
 
+**TS fuzzy** (:class:`FuzzyLinearisation`): the rollout of the rule-weighted local ARX models, its
+tangents carried step by step, the normalised Gaussian memberships differentiated with the poses they
+are scheduled on (``tests/test_fuzzy_sensitivity.py``).
+
 Cached NumPy copies of weights are rebuilt when any parameter or buffer of the source module is
 modified in place (torch's version counters), so a predictor whose array is trained further stays
 correct. Leading axes of ``forces`` broadcast against the context's batch, as for ``predict``.
@@ -42,12 +46,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from hcdrnn.errors import ConfigError
 from hcdrnn.models.baselines import GRU, MLP
 from hcdrnn.models.drnn import DRNN, HCDRNN
 from hcdrnn.shapes import to_numpy
 
-__all__ = ["AffineMap", "ArrayLinearisation", "Versions", "module_version", "supported_member", "tensor_leaves",
-           "versions"]
+__all__ = ["AffineMap", "ArrayLinearisation", "FuzzyLinearisation", "Versions", "module_version", "supported_member",
+           "tensor_leaves", "versions"]
 
 
 def module_version(module: nn.Module) -> tuple[int, ...]:
@@ -367,6 +372,115 @@ class AffineMap:
         if seed is None:
             return Y, None
         return Y, np.broadcast_to(self.M_F @ seed, (*lead, self.M_F.shape[0], seed.shape[-1])).copy()
+
+
+class FuzzyLinearisation:
+    """Forward-sensitivity rollout of a :class:`~hcdrnn.control.fuzzy.TSFuzzyModel` over planned forces.
+
+    Step ``k`` of :meth:`TSFuzzyModel.predict <hcdrnn.control.fuzzy.TSFuzzyModel.predict>` is
+    ``ŷ(t+k+1) = Σ_r w_r L_r``, ``L_r = A_r φ_y + B_r φ_u + c_r`` on the pose window ``φ_y`` (measured
+    poses, then the rollout's own) and the force window ``φ_u``, with ``w = softmax(ℓ)`` of the rules'
+    Gaussian log-memberships at ``x = y(t+k)`` on the scheduling axes. Up to a term common to all rules
+    (which the softmax drops), ``ℓ_r = (x − o)·(c_r − o)/σ² − ½‖(c_r − o)/σ‖²`` with ``o`` the centres'
+    mean, an affine map of the pose (:attr:`gain`); hence ``∂w_r/∂x = w_r (g_r − Σ_r' w_r' g_r')`` with
+    ``g_r = (c_r − o)/σ²`` (the same as with ``g_r = −(x − c_r)/σ²``). The tangent of a step is then
+
+        dŷ(t+k+1) = Āᵀ dφ_y + B̄ᵀ dφ_u + Σ_r L_r (w_r (g_r − ḡ))ᵀ dx,   Ā = Σ_r w_r A_r, B̄ = Σ_r w_r B_r,
+
+    the membership term folded into ``Ā``'s block of ``y(t+k)``. The force part of every step comes in
+    one product with the constant seed windows, so only the pose part recurs, step by step (one matrix
+    product each). Windows are stored oldest lag first: the model's regressor rows are reordered once.
+    """
+
+    def __init__(self, model: nn.Module) -> None:
+        cfg = model.config
+        self.n_y, self.n_u, self.n_f = cfg.n_y, cfg.n_u, cfg.n_f
+        R, ny6, nu6, n_out = cfg.n_rules, cfg.n_y * cfg.n_out, cfg.n_u * cfg.n_f, cfg.n_out
+        self.R, self.n_out = R, n_out
+        theta = to_numpy(model.theta)  # (R, P, n_out), lags newest first
+        ty = theta[:, :ny6].reshape(R, cfg.n_y, n_out, n_out)[:, ::-1].reshape(R, ny6, n_out)  # oldest first
+        tu = theta[:, ny6:].reshape(R, cfg.n_u, cfg.n_f, n_out)[:, ::-1].reshape(R, nu6, n_out)
+        self.local_y = np.ascontiguousarray(ty.transpose(1, 0, 2).reshape(ny6, R * n_out))  # φ_y ↦ every L_r
+        self.local_u = np.ascontiguousarray(tu.transpose(1, 0, 2).reshape(cfg.n_u, cfg.n_f, R * n_out))  # per lag
+        self.bias = to_numpy(model.bias).reshape(R * n_out).copy()
+        self.blend_y = np.ascontiguousarray(ty.transpose(0, 2, 1).reshape(R, n_out * ny6))  # w ↦ Āᵀ
+        self.blend_u = np.ascontiguousarray(tu.transpose(0, 2, 1).reshape(R, n_out * nu6))  # w ↦ B̄ᵀ
+        centres, sigma, axes = to_numpy(model.centres), to_numpy(model.sigma), list(cfg.scheduling)
+        self.origin = np.zeros(n_out, dtype=centres.dtype)
+        self.origin[axes] = centres.mean(0)  # o per pose axis (an axis scheduled twice: either mean, as exact)
+        origin = self.origin[axes]
+        self.gain = np.zeros((n_out, R), dtype=centres.dtype)  # ℓ = (y − o) @ gain + offset; gainᵀ: the g_r
+        np.add.at(self.gain, axes, ((centres - origin) / sigma**2).T)
+        self.offset = -0.5 * np.square((centres - origin) / sigma).sum(-1)
+        self.g = np.ascontiguousarray(self.gain.T)  # (R, n_out)
+        self._seed: tuple[Any, np.ndarray] = (None, np.empty(0))  # (seed, its force windows)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_seed": (None, np.empty(0))}
+
+    def context(self, pose_hist: Tensor, force_hist: Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """The poses ``y(t−n_y+1) … y(t)`` and forces ``u(t−n_u+1) … u(t−1)`` of the histories, NumPy."""
+        ph, fh = to_numpy(pose_hist), to_numpy(force_hist)
+        return ph[..., ph.shape[-2] - self.n_y :, :], fh[..., fh.shape[-2] - (self.n_u - 1) :, :]
+
+    def __call__(self, ctx: tuple[np.ndarray, np.ndarray], forces: np.ndarray,
+                 seed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """``Ŷ (..., B, hp, 6)`` and, given ``seed = ∂F/∂U`` (hp·6, n), ``∂Ŷ/∂U (..., B, hp·6, n)``, for
+        ``forces`` ``F = [u(t) … u(t+hp−1)]`` ``(..., B, hp, 6)`` from the :meth:`context` ``ctx``."""
+        if forces.ndim < 2 or forces.shape[-1] != self.n_f:
+            raise ConfigError(f"forces must be (..., hp, {self.n_f}), got {forces.shape}")
+        ph, fh = ctx
+        hp, n_y, n_u, o = forces.shape[-2], self.n_y, self.n_u, self.n_out
+        if seed is not None and seed.shape[0] != hp * self.n_f:
+            raise ConfigError(f"seed must have hp·{self.n_f} = {hp * self.n_f} rows, got {seed.shape}")
+        lead = np.broadcast_shapes(forces.shape[:-2], ph.shape[:-2], fh.shape[:-2])
+        dtype = np.result_type(ph, fh, forces, self.bias)
+        ys = np.empty((*lead, n_y + hp, o), dtype=dtype)  # y(t−n_y+1) … y(t), then ŷ(t+1) … ŷ(t+hp)
+        ys[..., :n_y, :] = ph
+        us = np.empty((*lead, n_u - 1 + hp, self.n_f), dtype=dtype)  # u(t−n_u+1) … u(t+hp−1)
+        us[..., : n_u - 1, :] = fh
+        us[..., n_u - 1 :, :] = forces
+        L = np.broadcast_to(self.bias, (*lead, hp, self.R * o)).copy()  # every step's L_r, the forces' part first
+        for j in range(n_u):
+            L += us[..., j : j + hp, :] @ self.local_u[j]
+        w = np.empty((*lead, hp, self.R), dtype=dtype)
+        flat = ys.reshape(*lead, -1)
+        for k in range(hp):
+            L[..., k, :] += flat[..., o * k : o * (k + n_y)] @ self.local_y
+            logits = (ys[..., n_y - 1 + k, :] - self.origin) @ self.gain + self.offset
+            e = np.exp(logits - logits.max(-1, keepdims=True))
+            wk = w[..., k, :]
+            np.divide(e, e.sum(-1, keepdims=True), out=wk)
+            ys[..., n_y + k, :] = (wk[..., None, :] @ L[..., k, :].reshape(*lead, self.R, o))[..., 0, :]
+        Y = ys[..., n_y:, :].copy()
+        if seed is None:
+            return Y, None
+        return Y, self._tangents(L.reshape(*lead, hp, self.R, o), w, seed)
+
+    def _tangents(self, L: np.ndarray, w: np.ndarray, seed: np.ndarray) -> np.ndarray:
+        """``∂Ŷ/∂U (..., hp·6, n)`` from the rules' local predictions ``L`` (..., hp, R, 6) and memberships
+        ``w`` (..., hp, R) of every step (class doc)."""
+        lead, hp, o, n_y = w.shape[:-2], w.shape[-2], self.n_out, self.n_y
+        n = seed.shape[-1]
+        pose = (w @ self.blend_y).reshape(*lead, hp, o, n_y * o)  # Āᵀ of every step
+        dw = w[..., None] * (self.g - (w @ self.g)[..., None, :])  # ∂w/∂y(t+k), (..., hp, R, 6)
+        pose[..., (n_y - 1) * o :] += L.swapaxes(-1, -2) @ dw  # the memberships' term, on y(t+k)
+        forces = (w @ self.blend_u).reshape(*lead, hp, o, -1)  # B̄ᵀ of every step
+        dys = np.zeros((*lead, (n_y + hp) * o, n), dtype=np.result_type(w, seed))  # d[y(t−n_y+1) … ŷ(t+hp)]
+        out = dys[..., n_y * o :, :].reshape(*lead, hp, o, n)
+        np.matmul(forces, self._force_windows(seed), out=out)
+        for k in range(1, hp):  # step 0 reads measured poses only
+            out[..., k, :, :] += pose[..., k, :, :] @ dys[..., o * k : o * (k + n_y), :]
+        return dys[..., n_y * o :, :]
+
+    def _force_windows(self, seed: np.ndarray) -> np.ndarray:
+        """``dφ_u`` of every step, ``(hp, n_u·6, n)``: the rows of ``seed`` for ``u(t+k−n_u+1) … u(t+k)`` (zero
+        for the applied forces before ``t``); kept for the last seed."""
+        if self._seed[0] is not seed:
+            nf, hp = self.n_f, seed.shape[0] // self.n_f
+            padded = np.concatenate([np.zeros(((self.n_u - 1) * nf, seed.shape[1]), dtype=seed.dtype), seed])
+            self._seed = (seed, np.stack([padded[nf * k : nf * (k + self.n_u)] for k in range(hp)]))
+        return self._seed[1]
 
 
 def cached(owner: Any, key: tuple, build: Callable[[], Any], slot: str = "_fast_cache") -> Any:
