@@ -3,7 +3,8 @@
 Run: ``python bench/bench_closed_loop.py [--checkpoint checkpoints/hcdrnn_hp10] [--data data/stewart.h5]
 [--controller hcdrnn_nmpc] [--repeats 1]``.
 
-The controller of the experiments (``tracking.controller_factories``) runs every paper path at B = 1
+The controller of the experiments (``tracking.controller_factories``: on the checkpoint's array, or on a
+model fitted on the dataset's training split, ``arx_mpc``, ``fuzzy_nmpc``) runs every paper path at B = 1
 (``run_experiment``), then all of them as one batch (B = 4, ``run_experiments``, as ``evaluate.py`` runs
 them). Per run the script prints the median, p99 and maximum of the controller's step time (observation,
 solve and bookkeeping: ``StepInfo.solve_time``) and the closed-loop IAE over x, y, z, so that a change
@@ -19,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hcdrnn.control.registry import get_controller
 from hcdrnn.data import load_dataset
 from hcdrnn.errors import ArgumentParser, ConfigError, HcdrnnError, positive, report
 from hcdrnn.experiments.tracking import EXPERIMENTS, controller_factories, metrics, run_experiment, run_experiments
@@ -35,12 +37,14 @@ def run(args) -> None:
     torch.set_num_threads(1)
     path = Path(args.checkpoint)
     array = build_from_checkpoint(load_checkpoint(path / "best.pt" if path.is_dir() else path))
-    plant = load_dataset(args.data).plant
-    makes = controller_factories(plant, {path.stem if path.is_file() else path.name: array}, None)
+    data = load_dataset(args.data)
+    plant = data.plant
+    makes = controller_factories(plant, {path.stem if path.is_file() else path.name: array}, data)
     if args.controller not in makes:
         raise ConfigError(f"--controller {args.controller!r} is not built on {args.checkpoint}; choose from {sorted(makes)}")
     make = makes[args.controller]
-    print(f"{args.controller} on {args.checkpoint}: step time median / p99 / max (ms), IAE xyz (m)")
+    source = args.data if get_controller(args.controller).needs_dataset else args.checkpoint
+    print(f"{args.controller} on {source}: step time median / p99 / max (ms), IAE xyz (m)")
     for rep in range(1, args.repeats + 1):
         for name, exp in EXPERIMENTS.items():
             result = run_experiment(exp, make, plant)
@@ -53,8 +57,10 @@ def run(args) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = ArgumentParser(prog="bench_closed_loop", description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", default="checkpoints/hcdrnn_hp10", help="control array (dir or best.pt)")
-    p.add_argument("--data", default="data/stewart.h5", help="dataset whose plant runs the loops")
-    p.add_argument("--controller", default="hcdrnn_nmpc", help="registry name of a controller on that array")
+    p.add_argument("--data", default="data/stewart.h5",
+                   help="dataset whose plant runs the loops (and whose training split arx_mpc, fuzzy_nmpc fit)")
+    p.add_argument("--controller", default="hcdrnn_nmpc",
+                   help="registry name of a controller on that array or on the dataset")
     p.add_argument("--repeats", type=positive(int), default=1, help="runs of the whole set (default 1)")
     args = p.parse_args(argv)
     try:
