@@ -174,3 +174,11 @@ def test_random_sweep_is_reproducible_and_table1_expands(tmp_path):
         assert {t.config["train"][key] for t in table1} == {base["train"][key]}, key
     assert {t.config["model"]["n_y"] for t in table1} == {base["model"]["n_y"]} and len(table1) == 9
     assert json.loads(json.dumps(table1[0].config))["model"]["member"] == "hcdrnn"
+
+
+def test_trial_ids_keep_a_value_s_sign_and_drop_only_separators():
+    from hcdrnn.train.sweep import trial_id
+
+    names = {"train.x": "x"}
+    ids = [trial_id({"train.x": v}, 0, names) for v in (-1, 1, -0.5, "a b", " c ", [1, -2], [1, 2])]
+    assert ids == ["x=-1_seed0", "x=1_seed0", "x=-0.5_seed0", "x=a-b_seed0", "x=c_seed0", "x=1--2_seed0", "x=1-2_seed0"]

@@ -271,7 +271,10 @@ def _fmt_value(v: Any) -> str:
         s = json.dumps(v, sort_keys=True, separators=(",", ":"))
     else:
         s = str(v)
-    return re.sub(r"[^A-Za-z0-9.+-]+", "-", s).strip("-") or "x"
+    out = re.sub(r"[^A-Za-z0-9.+-]+", "-", s)
+    # strip the separators the substitution left at the ends, not a value's own sign (-1 is not 1)
+    out = out if s.startswith("-") else out.lstrip("-")
+    return (out if s.endswith("-") else out.rstrip("-")) or "x"
 
 
 def _short_names(keys: list[str]) -> dict[str, str]:
