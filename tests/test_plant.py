@@ -3,6 +3,7 @@ and an independent Lagrangian derivation."""
 
 import json
 import math
+import re
 
 import pytest
 import torch
@@ -497,6 +498,25 @@ def test_numpy_path_equals_the_torch_path_to_the_bit(plant, monkeypatch, batch, 
     assert not numpy_ready(_rows(q))
     for out, call in zip(fast, calls):
         assert same(out, call())
+
+
+@pytest.mark.parametrize("shape", [(40,), (4, 12), (71,)])
+def test_blocked_inverse_dynamics_equals_one_block_to_the_bit(plant, monkeypatch, shape):
+    """Inverse dynamics in blocks of poses (the last one taking the remainder) gives the bits of one
+    call on the whole batch, and its checks name a bad pose by its place in the batch."""
+    import hcdrnn.plant.dynamics as dynamics
+    from hcdrnn.plant.kinematics import _rows
+
+    q, qd, qdd = (x.reshape(*shape, 6) for x in random_states(math.prod(shape), seed=len(shape)))
+    whole = inverse_dynamics(q, qd, qdd, plant)
+    monkeypatch.setattr(dynamics, "BLOCK_ROWS", 16)
+    assert len(dynamics._blocks([_rows(q)], plant)) == math.prod(shape) // 16
+    assert torch.equal(inverse_dynamics(q, qd, qdd, plant), whole)
+    far = q.clone()
+    far.reshape(-1, 6)[-1, 2] += 2.0  # the last pose, in the last block: legs far too long
+    where = str(tuple(int(i) - 1 for i in shape))
+    with pytest.raises(WorkspaceError, match=rf"at sample {re.escape(where)} has length"):
+        inverse_dynamics(far, qd, qdd, plant)
 
 
 @pytest.mark.parametrize("numpy_path", [True, False])

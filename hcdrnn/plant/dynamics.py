@@ -133,12 +133,33 @@ def inverse_dynamics(
     if check:
         for x, name in zip(rows, ("pose", "pose rate", "pose acceleration")):
             check_finite(_unrows(x, shape), name)
-    q, qd, qdd, pt = _backend_inputs(params, *rows)
-    geo, jcols = posed = _posed(q, pt)
+    blocks = [_backend_inputs(params, *block) for block in _blocks(rows, params)]
+    posed = [_posed(b[0], b[-1]) for b in blocks]
     if check:
-        check_legs(_unrows(torch.as_tensor(geo.length), shape), params)
-        check_conditioning(torch.as_tensor(ops_of(jcols).permute(jcols, 2, 1, 0)).reshape(*shape, 6, 6))
-    return torch.as_tensor(_inverse_rows(posed, qd, qdd, pt)).reshape(*shape, 6)
+        lengths = torch.cat([torch.as_tensor(geo.length) for geo, _ in posed], 1)
+        jx = torch.cat([torch.as_tensor(ops_of(jcols).permute(jcols, 2, 1, 0)) for _, jcols in posed])
+        check_legs(_unrows(lengths, shape), params)
+        check_conditioning(jx.reshape(*shape, 6, 6))
+    forces = [torch.as_tensor(_inverse_rows(p, qd, qdd, pt)) for p, (_, qd, qdd, pt) in zip(posed, blocks)]
+    return (forces[0] if len(forces) == 1 else torch.cat(forces)).reshape(*shape, 6)
+
+
+# Inverse dynamics of more poses than this runs in blocks of this many (the last one takes the
+# remainder), whose temporaries stay in the CPU's cache. Each pose is computed on its own, and the
+# size is a multiple of torch's vector loops (16 doubles), so the poses that fall to the loops'
+# scalar tails are those of the whole batch: the same bits (blocks of 8 or 24 poses would differ).
+BLOCK_ROWS = 2048
+
+
+def _blocks(rows: list[torch.Tensor], params: StewartParams | PlantBatch) -> list[list[torch.Tensor]]:
+    """Batch-last rows (d, B) split into contiguous column blocks of ``BLOCK_ROWS``, the last one longer
+    (one block, the rows themselves: for a :class:`PlantBatch`, whose parameters are per row, and
+    under ``torch.compile``)."""
+    batch = rows[0].shape[1]
+    if batch <= BLOCK_ROWS or isinstance(params, PlantBatch) or torch.compiler.is_compiling():
+        return [rows]
+    bounds = [*range(0, batch - BLOCK_ROWS + 1, BLOCK_ROWS), batch]  # the last block takes the remainder
+    return [[r[:, i:j].contiguous() for r in rows] for i, j in zip(bounds, bounds[1:])]
 
 
 def _posed(q, pt: PlantTensors) -> tuple[_Geometry, torch.Tensor]:
