@@ -196,7 +196,7 @@ def _contract(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
     terms = ops_of(a).unbind(a * b, dim)
     acc = terms[0] + 0.0
     for t in terms[1:]:
-        acc = acc + t
+        acc += t  # in place: ``acc`` is this function's own array
     return acc
 
 

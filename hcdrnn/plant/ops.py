@@ -114,9 +114,14 @@ def cholesky_solve_unrolled(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def _by_torch(fn):
-    """``fn`` of torch applied to NumPy arrays (its array arguments, on their memory)."""
-    return lambda *args, **kwargs: fn(*(torch.from_numpy(a) if isinstance(a, np.ndarray) else a for a in args),
-                                      **kwargs).numpy()
+    """``fn`` of torch applied to one or two NumPy arrays (on their memory)."""
+    wrap = torch.from_numpy
+    return lambda a, b=None: (fn(wrap(a)) if b is None else fn(wrap(a), wrap(b))).numpy()
+
+
+def _sum_by_torch(x: np.ndarray, dim: int, keepdim: bool = False) -> np.ndarray:
+    """``torch.sum`` of a NumPy array over ``dim`` (on its memory)."""
+    return torch.from_numpy(x).sum(dim, keepdim).numpy()
 
 
 class _NumpyOps:
@@ -127,7 +132,7 @@ class _NumpyOps:
     sqrt = staticmethod(_by_torch(torch.sqrt))
     cos = staticmethod(_by_torch(torch.cos))
     sin = staticmethod(_by_torch(torch.sin))
-    sum = staticmethod(_by_torch(_TorchOps.sum))
+    sum = staticmethod(_sum_by_torch)
     matmul = staticmethod(_by_torch(torch.matmul))
     solve = staticmethod(_by_torch(torch.linalg.solve))
     solve_spd = solve  # (never compiled: torch.compile traces the torch path)
@@ -140,20 +145,23 @@ class _NumpyOps:
 
     @staticmethod
     def stack(arrays, dim: int = 0) -> np.ndarray:
-        """Stacked along a new dimension ``dim`` (the first: assigned into one buffer, faster than ``np.stack``)."""
-        if dim != 0:
-            return np.stack(arrays, axis=dim)
-        out = np.empty((len(arrays), *arrays[0].shape), dtype=arrays[0].dtype)
+        """Stacked along a new dimension ``dim`` (assigned into one buffer, faster than ``np.stack``)."""
+        shape = arrays[0].shape
+        dim %= len(shape) + 1
+        out = np.empty((*shape[:dim], len(arrays), *shape[dim:]), dtype=arrays[0].dtype)
+        lead = (slice(None),) * dim
         for i, a in enumerate(arrays):
-            out[i] = a
+            out[lead + (i,)] = a
         return out
 
     @staticmethod
     def unbind(x: np.ndarray, dim: int = 0) -> tuple[np.ndarray, ...]:
-        if dim % x.ndim:
-            dim %= x.ndim
-            x = x.transpose(dim, *range(dim), *range(dim + 1, x.ndim))
-        return tuple(x)
+        """The views along ``dim`` (another than the first: by indexing, faster than transposing)."""
+        dim %= x.ndim
+        if not dim:
+            return tuple(x)
+        lead = (slice(None),) * dim
+        return tuple([x[lead + (i,)] for i in range(x.shape[dim])])
 
     @classmethod
     def take(cls, x: np.ndarray, index: tuple[int, ...]) -> np.ndarray:
