@@ -83,6 +83,27 @@ def test_same_seed_gives_identical_data():
     assert c.fingerprint() != a.fingerprint()
 
 
+def test_generation_leaves_no_inference_tensors_in_the_caches(monkeypatch):
+    """generate_dataset runs in inference mode; the parameter and index caches it fills hold normal
+    tensors, so a gradient through the dynamics of the same plant works afterwards."""
+    import hcdrnn.plant.ops as ops
+    from hcdrnn.plant import inverse_dynamics
+
+    monkeypatch.setattr(ops, "NUMPY_MAX_BATCH", -1)  # the torch path, which fills the index caches
+    monkeypatch.setattr(ops._TorchOps, "_indices", {})
+    monkeypatch.setattr(ops._TorchOps, "_eyes", {})
+    plant = default_params()
+    ds = generate_dataset(plant, GeneratorConfig(trajectories=2, duration=0.3, paper_paths=False, seed=11),
+                          progress=False)
+    params = [v for pt in plant._cache.values() for v in pt if isinstance(v, torch.Tensor)]
+    cached = [*ops._TorchOps._indices.values(), *ops._TorchOps._eyes.values(), *params]
+    assert ops._TorchOps._indices and ops._TorchOps._eyes and params
+    assert not any(t.is_inference() for t in cached)
+    q = torch.tensor(ds.trajectories["excitation_000"].pose[:5], requires_grad=True)
+    (grad,) = torch.autograd.grad(inverse_dynamics(q, torch.zeros_like(q), torch.zeros_like(q), plant).sum(), q)
+    assert torch.isfinite(grad).all() and grad.abs().sum() > 0
+
+
 def test_cli_generate_and_info(tmp_path, capsys):
     out, csv = tmp_path / "d.h5", tmp_path / "d.csv"
     args = ["generate", "--out", str(out), "--csv", str(csv), "--trajectories", "2", "--duration", "0.3",

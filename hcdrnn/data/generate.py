@@ -239,6 +239,7 @@ def _record(ref: Trajectory, run: dict, i: int, n: int, name: str, split: str, k
     )
 
 
+@torch.inference_mode()
 def generate_dataset(
     params: StewartParams | None = None,
     cfg: GeneratorConfig = GeneratorConfig(),
@@ -250,6 +251,8 @@ def generate_dataset(
     optionally, the paper's three paths as test trajectories. Deterministic for a given seed.
 
     All paths run as one batch over the longest of them; each record is then cut to its own length.
+    The simulation needs no gradients and runs in inference mode (torch's tensor calls skip autograd's
+    bookkeeping); the records hold NumPy arrays.
     """
     params = default_params() if params is None else params
     gen = torch.Generator().manual_seed(cfg.seed)

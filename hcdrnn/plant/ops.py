@@ -67,7 +67,8 @@ class _TorchOps:
         if key not in cls._indices:
             if torch.compiler.is_compiling():
                 return x[list(index)]
-            cls._indices[key] = torch.tensor(index, device=x.device)
+            with torch.inference_mode(False):  # a normal tensor: the cache serves autograd callers too
+                cls._indices[key] = torch.tensor(index, device=x.device)
         return x.index_select(0, cls._indices[key])
 
     _eyes: dict = {}
@@ -77,7 +78,8 @@ class _TorchOps:
         """The (3, 3, 1) boolean identity on ``like``'s device (cached)."""
         key = like.device
         if key not in cls._eyes:
-            cls._eyes[key] = torch.eye(3, dtype=torch.bool, device=key)[:, :, None]
+            with torch.inference_mode(False):
+                cls._eyes[key] = torch.eye(3, dtype=torch.bool, device=key)[:, :, None]
         return cls._eyes[key]
 
 

@@ -182,25 +182,26 @@ class StewartParams:
         """The parameters as tensors (cached per dtype and device)."""
         key = (dtype, str(device))
         if key not in self._cache:
-            t = lambda v: torch.as_tensor(v, dtype=dtype, device=device)  # noqa: E731
-            self._cache[key] = PlantTensors(
-                a=t(self.base_joints),
-                b=t(self.platform_joints),
-                m=self.platform_mass,
-                c=t(self.platform_com),
-                inertia=t(self.platform_inertia),
-                m1=self.leg_lower_mass,
-                m2=self.leg_upper_mass,
-                e1=self.leg_lower_com,
-                e2=self.leg_upper_com,
-                it=self.leg_lower_inertia[0] + self.leg_upper_inertia[0],
-                ia=self.leg_lower_inertia[2] + self.leg_upper_inertia[2],
-                g=t(self.gravity),
-            )
-            pt = self._cache[key]
-            self._cache[key] = pt._replace(joints=torch.cat((pt.b, pt.c[None])).T[:, :, None],
-                                           a_cols=pt.a.T[:, :, None].contiguous(), g_col=pt.g[:, None, None],
-                                           inertia_cols=pt.inertia[:, :, None, None])
+            with torch.inference_mode(False):  # normal tensors: the cache serves autograd callers too
+                t = lambda v: torch.as_tensor(v, dtype=dtype, device=device)  # noqa: E731
+                self._cache[key] = PlantTensors(
+                    a=t(self.base_joints),
+                    b=t(self.platform_joints),
+                    m=self.platform_mass,
+                    c=t(self.platform_com),
+                    inertia=t(self.platform_inertia),
+                    m1=self.leg_lower_mass,
+                    m2=self.leg_upper_mass,
+                    e1=self.leg_lower_com,
+                    e2=self.leg_upper_com,
+                    it=self.leg_lower_inertia[0] + self.leg_upper_inertia[0],
+                    ia=self.leg_lower_inertia[2] + self.leg_upper_inertia[2],
+                    g=t(self.gravity),
+                )
+                pt = self._cache[key]
+                self._cache[key] = pt._replace(joints=torch.cat((pt.b, pt.c[None])).T[:, :, None],
+                                               a_cols=pt.a.T[:, :, None].contiguous(), g_col=pt.g[:, None, None],
+                                               inertia_cols=pt.inertia[:, :, None, None])
         return self._cache[key]
 
     def arrays(self, dtype: torch.dtype = torch.float64) -> PlantTensors:
@@ -303,12 +304,13 @@ class PlantBatch:
         """The nominal tensors with ``m`` (1, B) and ``inertia`` (B, 3, 3) per row (cached)."""
         key = (dtype, str(device))
         if key not in self._cache:
-            base = self.nominal.tensors(dtype, device)
-            self._cache[key] = base._replace(
-                m=self.platform_mass.to(dtype=dtype, device=device).reshape(1, -1),
-                inertia=self.platform_inertia.to(dtype=dtype, device=device),
-                inertia_cols=self.platform_inertia.to(dtype=dtype, device=device).permute(1, 2, 0)[:, :, None],
-            )
+            with torch.inference_mode(False):  # normal tensors, as in StewartParams.tensors
+                base = self.nominal.tensors(dtype, device)
+                self._cache[key] = base._replace(
+                    m=self.platform_mass.to(dtype=dtype, device=device).reshape(1, -1),
+                    inertia=self.platform_inertia.to(dtype=dtype, device=device),
+                    inertia_cols=self.platform_inertia.to(dtype=dtype, device=device).permute(1, 2, 0)[:, :, None],
+                )
         return self._cache[key]
 
     def arrays(self, dtype: torch.dtype = torch.float64) -> PlantTensors:
