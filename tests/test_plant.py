@@ -500,6 +500,21 @@ def test_numpy_path_equals_the_torch_path_to_the_bit(plant, monkeypatch, batch, 
         assert same(out, call())
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("batch", [1, 7, 16, 43, 300, 2049])
+def test_one_sum_over_stacked_leg_terms_adds_each_part_as_its_own_sum(batch, dtype):
+    """The mass matrix sums its leg terms (6, B), (3, 6, B) and (3, 3, 6, B) stacked, in one call:
+    each part gets the bits of its own sum over the legs."""
+    g = torch.Generator().manual_seed(batch)
+    alpha = torch.rand(6, batch, generator=g, dtype=DT).to(dtype)
+    rb = torch.randn(3, 7, batch, generator=g, dtype=DT).to(dtype)[:, :6]
+    arb = alpha * rb
+    terms = arb[:, None] * rb[None]
+    legs = torch.cat((alpha[None], arb, terms.reshape(9, 6, batch))).sum(1)
+    assert torch.equal(legs[:1], alpha.sum(0, keepdim=True)) and torch.equal(legs[1:4], arb.sum(1))
+    assert torch.equal(legs[4:].reshape(3, 3, batch), terms.sum(2))
+
+
 @pytest.mark.parametrize("shape", [(40,), (4, 12), (71,)])
 def test_blocked_inverse_dynamics_equals_one_block_to_the_bit(plant, monkeypatch, shape):
     """Inverse dynamics in blocks of poses (the last one taking the remainder) gives the bits of one

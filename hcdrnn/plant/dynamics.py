@@ -222,11 +222,14 @@ def _task_mass_matrix(geo: _Geometry, pt: PlantTensors, jcols: torch.Tensor) -> 
     beta = pt.m1 * k1**2 + pt.m2 * (k2**2 - 2.0 * k2) + pt.it * inv_l**2  # (6, B)
     alpha = pt.m2 + beta
     rb, r = geo.rb, geo.r
-    # Σ weight · GᵀG over the legs (weight α_i at R b_i) and the platform (weight m at r).
-    s0 = xp.sum(alpha, 0, keepdim=True) + pt.m  # (1, B)
+    # Σ weight · GᵀG over the legs (weight α_i at R b_i) and the platform (weight m at r). The three
+    # sums over the legs are one torch.sum of their terms stacked (13, 6, B): it adds each (6, B) the
+    # same way as a sum of each alone (tests/test_plant.py checks the bits against the torch path).
     arb = alpha * rb  # (3, 6, B)
-    s1 = (xp.sum(arb, 1, keepdim=True) + pt.m * r)[:, 0]  # (3, B)
-    rr = xp.sum(arb[:, None] * rb[None], 2) + pt.m * r[:, None, 0] * r[None, :, 0]  # (3, 3, B)
+    legs = xp.sum(xp.cat((alpha[None], arb, (arb[:, None] * rb[None]).reshape(9, 6, -1))), 1)  # (13, B)
+    s0 = legs[:1] + pt.m  # (1, B)
+    s1 = legs[1:4] + pt.m * r[:, 0]  # (3, B)
+    rr = legs[4:].reshape(3, 3, -1) + pt.m * r[:, None, 0] * r[None, :, 0]  # (3, 3, B)
     trace = rr[0, 0] + rr[1, 1] + rr[2, 2]
     eye = xp.eye3(s0)
     signed = xp.cat((xp.zeros_like(s0), s1, -s1))
