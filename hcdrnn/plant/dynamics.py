@@ -223,8 +223,8 @@ def _task_mass_matrix(geo: _Geometry, pt: PlantTensors, jcols: torch.Tensor) -> 
     alpha = pt.m2 + beta
     rb, r = geo.rb, geo.r
     # Σ weight · GᵀG over the legs (weight α_i at R b_i) and the platform (weight m at r). The three
-    # sums over the legs are one torch.sum of their terms stacked (13, 6, B): it adds each (6, B) the
-    # same way as a sum of each alone (tests/test_plant.py checks the bits against the torch path).
+    # sums over the legs are one torch.sum of their terms stacked (13, 6, B): it adds each (6, B) as
+    # a sum of that part alone would, to the bit (tests/test_plant.py).
     arb = alpha * rb  # (3, 6, B)
     legs = xp.sum(xp.cat((alpha[None], arb, (arb[:, None] * rb[None]).reshape(9, 6, -1))), 1)  # (13, B)
     s0 = legs[:1] + pt.m  # (1, B)
