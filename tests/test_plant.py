@@ -517,8 +517,8 @@ def test_one_sum_over_stacked_leg_terms_adds_each_part_as_its_own_sum(batch, dty
 
 @pytest.mark.parametrize("shape", [(40,), (4, 12), (71,)])
 def test_blocked_inverse_dynamics_equals_one_block_to_the_bit(plant, monkeypatch, shape):
-    """Inverse dynamics in blocks of poses (the last one taking the remainder) gives the bits of one
-    call on the whole batch, and its checks name a bad pose by its place in the batch."""
+    """Inverse dynamics in blocks of poses (the last one taking the remainder) gives the bits and the
+    memory layout of one call on the whole batch, and its checks name a bad pose by its place in it."""
     import hcdrnn.plant.dynamics as dynamics
     from hcdrnn.plant.kinematics import _rows
 
@@ -526,7 +526,8 @@ def test_blocked_inverse_dynamics_equals_one_block_to_the_bit(plant, monkeypatch
     whole = inverse_dynamics(q, qd, qdd, plant)
     monkeypatch.setattr(dynamics, "BLOCK_ROWS", 16)
     assert len(dynamics._blocks([_rows(q)], plant)) == math.prod(shape) // 16
-    assert torch.equal(inverse_dynamics(q, qd, qdd, plant), whole)
+    blocked = inverse_dynamics(q, qd, qdd, plant)
+    assert torch.equal(blocked, whole) and blocked.stride() == whole.stride()  # laid out as one solve's result
     far = q.clone()
     far.reshape(-1, 6)[-1, 2] += 2.0  # the last pose, in the last block: legs far too long
     where = str(tuple(int(i) - 1 for i in shape))

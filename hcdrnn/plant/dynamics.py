@@ -141,7 +141,9 @@ def inverse_dynamics(
         check_legs(_unrows(lengths, shape), params)
         check_conditioning(jx.reshape(*shape, 6, 6))
     forces = [torch.as_tensor(_inverse_rows(p, qd, qdd, pt)) for p, (_, qd, qdd, pt) in zip(posed, blocks)]
-    return (forces[0] if len(forces) == 1 else torch.cat(forces)).reshape(*shape, 6)
+    # Joined in the layout of one solve's result, (B, 6) column-major: a caller's copies (empty_like)
+    # and NumPy views of it are laid out as without blocks.
+    return (forces[0] if len(forces) == 1 else torch.cat([f.T for f in forces], 1).T).reshape(*shape, 6)
 
 
 # Inverse dynamics of more poses than this runs in blocks of this many (the last one takes the
