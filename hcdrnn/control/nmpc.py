@@ -32,8 +32,9 @@ and one backward pass on ``U`` replicated once per output (:meth:`NMPCProblem.ja
 on batch rows being independent and on predictors broadcasting extra leading axes.
 
 **NumPy solvers.** On the fast path (``fast`` and ``fast_solver``, the defaults) the whole solve runs in
-NumPy (:class:`_NumpySolver`): the same algorithms step for step, equal to the torch methods below
-(``fast_solver=False``, the reference) to rounding (``tests/test_fast_solver.py``: 1e−10, the same
+NumPy (:class:`_NumpySolver`): the same algorithms step for step but for the active-set solve, which
+reaches the same minimiser from an interior-point crash where limits bind (class doc); equal to the
+torch methods below (``fast_solver=False``, the reference) to rounding (``tests/test_fast_solver.py``: 1e−10, the same
 active limits); predictors without a fast path use the torch solvers. :class:`NMPCController` does
 its post-solve bookkeeping (finite checks, hold, projection) in NumPy for every predictor.
 
