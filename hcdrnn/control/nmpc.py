@@ -895,25 +895,11 @@ class _NumpySolver:
         linearly independent); returns the final step."""
         batch, n = delta.shape
         done = np.zeros(batch, dtype=bool)
-        C, use, lo, hi, rel = self.C, self.use, qp.lo, qp.hi, qp.rel
         diag, rows = np.arange(2 * n), np.arange(batch)
         for _ in range(rounds):
-            work = state != 0
-            if _some(work):
-                multipliers, P, dp = self._working_set(work, np.where(state < 0, lo, np.where(state > 0, hi, 0.0)))
-                RP, b = qp.R0 @ P, qp.b0 + (qp.R0 @ dp[..., None])[..., 0]
-            else:  # no working rows (in every batch row): P = I, δ_p = 0 and no multipliers
-                multipliers, P, dp, RP, b = None, self.eye, np.zeros((batch, n), dtype=delta.dtype), qp.R0, qp.b0
-            y = self._least_squares(qp, RP, b)
-            p_ = dp + (P @ y[..., None])[..., 0] - delta  # towards the working set's minimiser
-            q = p_ @ C.T
-            eps = rel * (1.0 + np.abs(p_).max(1, keepdims=True))
-            room = np.maximum(np.where(q < 0, c - lo, hi - c), 0.0)
-            cand = use & (state == 0) & (np.abs(q) > eps)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ratio = np.where(cand, room / np.maximum(np.abs(q), eps), np.inf)
-            block = ratio.argmin(1)
-            alpha = ratio[rows, block]
+            target, multipliers = self._minimiser(qp, state)
+            p_ = target - delta  # towards the working set's minimiser
+            q, block, alpha = self._first_block(qp, state, p_, c)
             blocked = (alpha < 1) & ~done
             alpha = np.where(done, 0.0, np.minimum(alpha, 1.0))[:, None]
             delta, c = delta + alpha * p_, c + alpha * q
@@ -931,26 +917,39 @@ class _NumpySolver:
                 break
         return delta
 
+    def _minimiser(self, qp: "_QP", state):
+        """The model's minimiser on the working set ``state`` (its limits at their bounds), (B, n), and the map of
+        ``½∇`` to the working rows' multipliers (None where no row works in any batch row)."""
+        work = state != 0
+        if _some(work):
+            multipliers, P, dp = self._working_set(work, np.where(state < 0, qp.lo, np.where(state > 0, qp.hi, 0.0)))
+            y = self._least_squares(qp, qp.R0 @ P, qp.b0 + (qp.R0 @ dp[..., None])[..., 0])
+            return dp + (P @ y[..., None])[..., 0], multipliers
+        return self._least_squares(qp, qp.R0, qp.b0), None  # P = I, δ_p = 0
+
+    def _first_block(self, qp: "_QP", state, p_, c):
+        """The ratio test of the step ``p_`` (B, n) from ``c = C δ``: ``q = C p``, the first limit off the working
+        set that it reaches (B,) and the step length to it (B,; inf where none)."""
+        q = p_ @ self.C.T
+        eps = qp.rel * (1.0 + np.abs(p_).max(1, keepdims=True))
+        room = np.maximum(np.where(q < 0, c - qp.lo, qp.hi - c), 0.0)
+        cand = self.use & (state == 0) & (np.abs(q) > eps)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(cand, room / np.maximum(np.abs(q), eps), np.inf)
+        block = ratio.argmin(1)
+        return q, block, ratio[np.arange(q.shape[0]), block]
+
     def _crash(self, qp: "_QP", tol: np.ndarray):
         """A feasible start near the solution for :meth:`_rounds`: the limits that an interior-point solve of
         the model finds active (:meth:`_interior_point`), kept independent; from ``δ = 0`` the step moves
         towards that set's minimiser as far as it stays feasible, and works on the limits of the set at their
         bound there (all of them where it got there), and on the one that stopped it.
         Returns ``(state, delta, c)``, ``c = C δ``."""
-        C, use = self.C, self.use
-        batch, n = qp.g0.shape
         found = self._independent(self._interior_point(qp))
-        _, P, dp = self._working_set(found != 0, np.where(found < 0, qp.lo, np.where(found > 0, qp.hi, 0.0)))
-        y = self._least_squares(qp, qp.R0 @ P, qp.b0 + (qp.R0 @ dp[..., None])[..., 0])
-        delta = dp + (P @ y[..., None])[..., 0]  # the set's minimiser, reached where no other limit is in the way
-        q = delta @ C.T
-        eps = qp.rel * (1.0 + np.abs(delta).max(1, keepdims=True))
-        room = np.maximum(np.where(q < 0, -qp.lo, qp.hi), 0.0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.where(use & (found == 0) & (np.abs(q) > eps), room / np.maximum(np.abs(q), eps), np.inf)
-        block = ratio.argmin(1)
-        alpha = np.minimum(ratio[np.arange(batch), block], 1.0)[:, None]
-        delta, c = alpha * delta, alpha * q
+        target = self._minimiser(qp, found)[0]
+        q, block, alpha = self._first_block(qp, found, target, np.zeros_like(qp.lo))
+        alpha = np.minimum(alpha, 1.0)[:, None]
+        delta, c = alpha * target, alpha * q
         state = np.where((found < 0) & (c <= qp.lo + tol) | (found > 0) & (c >= qp.hi - tol), found, 0)
         blocked = np.flatnonzero(alpha[:, 0] < 1)
         state[blocked, block[blocked]] = np.where(q[blocked, block[blocked]] < 0, -1, 1)
