@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from hcdrnn.control import LinearPredictor, NMPCProblem
-from hcdrnn.control.nmpc import _NumpySolver
+from hcdrnn.control import LinearPredictor, NMPCController, NMPCProblem
+from hcdrnn.control.nmpc import _QP, _NumpySolver, _tolerances
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_bench_nmpc import random_array, random_context  # noqa: E402
@@ -174,28 +174,108 @@ def _jump_problem(seed: int, hu: int = 4, batch: int = 1):
     return problem, U, r, A, u_prev
 
 
-@pytest.mark.parametrize("seed, batch", [(0, 1), (1, 1), (2, 3)])
-def test_interior_point_finds_the_active_set_of_a_many_limit_step(seed, batch):
-    """On steps where most of the 2·H_u·6 limits bind, the interior-point method names exactly the limits active
-    at the torch reference's minimiser (known answer), and the crash and rounds reach that minimiser."""
-    problem, U, r, A, u_prev = _jump_problem(seed, batch=batch)
+def _limits_at(solver, U, u_prev, delta) -> np.ndarray:
+    """The limits (B, 2n) at their bound at the step ``delta`` (B, n) from ``U``: −1 lower, +1 upper."""
+    c = np.concatenate([delta @ solver.D.T, delta], 1)  # C δ
+    lo, hi = solver._step_bounds(U.flatten(1).numpy(), u_prev.numpy())
+    return np.where(np.abs(c - lo) <= 1e-9, -1, np.where(np.abs(c - hi) <= 1e-9, 1, 0))
+
+
+def _reference_and_fast_step(problem, U, r, A, u_prev, verify=None):
+    """The torch reference's active-set step and the NumPy one (checked equal to TOL), and whether the NumPy
+    solve fell back to the crash and rounds; ``verify`` replaces the interior point's check."""
     n = A.shape[-1]
     ref = problem._active_set_step(U, r, A, u_prev, rounds=4 * n)
     solver = _NumpySolver.of(problem)
-    found = []
-    solver._interior_point = lambda *a, f=solver._interior_point: found.append(f(*a)) or found[-1]
+    crashes = []
+    solver._crash = lambda *a, f=solver._crash: crashes.append(1) or f(*a)
+    if verify is not None:
+        solver._verify = verify
     try:
         new = solver.active_set_step(U.numpy(), r.numpy(), A.numpy(), u_prev.numpy(), 4 * n)
     finally:
-        del solver._interior_point
+        vars(solver).pop("_crash"), vars(solver).pop("_verify", None)
     assert np.abs(new - ref.numpy()).max() <= TOL * (1 + float(U.abs().max()))
-    assert len(found) == 1
-    c = np.concatenate([ref.flatten(1).numpy() @ solver.D.T, ref.flatten(1).numpy()], 1)  # C δ at the reference
-    lo, hi = solver._step_bounds(U.flatten(1).numpy(), u_prev.numpy())
-    at = np.where(np.abs(c - lo) <= 1e-9, -1, np.where(np.abs(c - hi) <= 1e-9, 1, 0))
-    assert (at != 0).sum() >= n // 2  # many limits do bind
-    assert np.array_equal(solver._independent(found[0]), solver._independent(at))
+    return ref, new, bool(crashes)
 
+
+@pytest.mark.parametrize("seed, batch", [(0, 1), (1, 1), (2, 3)])
+def test_interior_point_finds_the_active_set_of_a_many_limit_step(seed, batch):
+    """On steps where most of the 2·H_u·6 limits bind, the interior-point method names a set that its check
+    confirms (no crash, no round), the limits active at the torch reference's minimiser (known answer)."""
+    problem, U, r, A, u_prev = _jump_problem(seed, batch=batch)
+    solver, n = _NumpySolver.of(problem), A.shape[-1]
+    ref, new, crashes = _reference_and_fast_step(problem, U, r, A, u_prev)
+    assert not crashes
+    at = _limits_at(solver, U, u_prev, ref.flatten(1).numpy())
+    assert (at != 0).sum() >= n // 2  # many limits do bind
+    assert np.array_equal(solver._independent(_limits_at(solver, U, u_prev, new.reshape(batch, n))),
+                          solver._independent(at))
+
+
+def test_verify_accepts_the_constrained_minimiser_and_corrects_a_wrong_set():
+    """Known answer: with H = I, g₀ = −t and rate limits too loose to bind, the minimiser is the box clip of t.
+    The check confirms the box rows that clip, and names what is wrong with a set that lacks one (violated:
+    added) or holds one that pulls the wrong way (its multiplier's sign: dropped)."""
+    pred = random_context(random_array("mlp", "own", hp=4, seed=1))
+    problem = NMPCProblem(pred, hp=4, hu=2, solver="gauss_newton", u_min=6.0, u_max=10.5, du_max=50.0)
+    solver, n = _NumpySolver.of(problem), 12
+    U = np.full((1, n), 8.0)
+    lo, hi = solver._step_bounds(U, np.full((1, 6), 8.0))
+    t = np.linspace(-4.0, 4.0, n)[None]  # steps to −4 … +4 N: the box (−2, +2.5 N about 8 N) clips the ends
+    H = np.eye(n)[None]
+    qp = _QP(lo, hi, -t, H, None, None, 0.0, *_tolerances(np.dtype(np.float64)))
+    space = solver._range_space(qp, t)
+    clip = np.clip(t, -2.0, 2.5)
+    right = np.zeros((1, 2 * n), dtype=np.int64)
+    right[0, n:] = np.where(t[0] < -2.0, -1, np.where(t[0] > 2.5, 1, 0))
+    delta, ok, state = solver._verify(qp, space, right)
+    assert ok.all() and np.abs(delta - clip).max() <= 1e-12 and np.array_equal(state, right)
+    missing = right.copy()
+    missing[0, n] = 0  # the lowest sample's lower bound left out: its step −4 N violates it
+    delta, ok, state = solver._verify(qp, space, missing)
+    assert not ok.any() and np.array_equal(state, right)
+    extra = right.copy()
+    extra[0, n + 6] = 1  # a sample whose step (0.36 N) is well inside held at its upper bound: it pulls down
+    delta, ok, state = solver._verify(qp, space, extra)
+    assert not ok.any() and np.array_equal(state, right)
+
+
+def test_interior_point_warm_start_gives_the_same_step_and_reset_clears_it():
+    """Solving the same model twice: the second interior-point solve starts from the first one's slacks and
+    multipliers, in fewer Newton steps, at the same step (the check confirms the minimiser either way);
+    NMPCController.reset clears the warm start."""
+    problem, U, r, A, u_prev = _jump_problem(1)
+    solver, n = _NumpySolver.of(problem), A.shape[-1]
+    args = (U.numpy(), r.numpy(), A.numpy(), u_prev.numpy(), 4 * n)
+    steps = []
+    inverse = np.linalg.inv
+    for _ in range(2):
+        calls = []
+        np.linalg.inv = lambda a, calls=calls: calls.append(1) or inverse(a)
+        try:
+            steps.append((solver.active_set_step(*args), len(calls)))
+        finally:
+            np.linalg.inv = inverse
+    (cold, cold_calls), (warm, warm_calls) = steps
+    assert warm_calls < cold_calls
+    assert np.abs(warm - cold).max() <= 1e-12 * (1 + float(U.abs().max()))
+    assert solver.warm_start is not None
+    NMPCController(problem)  # (its reset)
+    assert solver.warm_start is None
+
+
+def test_rounds_reach_the_minimiser_where_the_check_fails():
+    """Where the check confirms no set (degenerate limits), the reference's rounds from the interior point's
+    set reach the minimiser: forced here by a check that never passes."""
+    for seed, batch in [(0, 1), (2, 3)]:
+        problem, U, r, A, u_prev = _jump_problem(seed, batch=batch)
+        check = _NumpySolver.of(problem)._verify
+
+        def failing(qp, space, state, check=check, batch=batch):
+            return check(qp, space, state)[0], np.zeros(batch, dtype=bool), state
+
+        assert _reference_and_fast_step(problem, U, r, A, u_prev, verify=failing)[2]  # (equal: checked there)
 
 
 @pytest.mark.parametrize("du_max", [0.3, 50.0])  # the rate limits bind, or only the box does

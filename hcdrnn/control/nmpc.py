@@ -33,7 +33,8 @@ on batch rows being independent and on predictors broadcasting extra leading axe
 
 **NumPy solvers.** On the fast path (``fast`` and ``fast_solver``, the defaults) the whole solve runs in
 NumPy (:class:`_NumpySolver`): the same algorithms step for step but for the active-set solve, which
-reaches the same minimiser from an interior-point crash where limits bind (class doc); equal to the
+reaches the same minimiser by an interior-point solve and a check of its active set where limits bind
+(class doc); equal to the
 torch methods below (``fast_solver=False``, the reference) to rounding (``tests/test_fast_solver.py``: 1e−10, the same
 active limits); predictors without a fast path use the torch solvers. :class:`NMPCController` does
 its post-solve bookkeeping (finite checks, hold, projection) in NumPy for every predictor.
@@ -540,6 +541,7 @@ class NMPCController:
 
     def reset(self, batch: int = 1) -> None:
         self.problem.predictor.reset(batch)
+        _NumpySolver.of(self.problem).warm_start = None  # each run starts the interior point cold
         self._prime_pending = self.prehistory is not None  # primed at the first step (the batch is known then)
         self._plan: Tensor | None = None  # (B, H_u, 6) last plan (or the hold)
         self._last: Tensor | None = None  # (B, 6) forces returned last
@@ -659,6 +661,9 @@ def _tolerances(dtype: np.dtype) -> tuple[float, float]:
     return max(1e-12, 64 * eps), max(1e-9, 1e3 * eps)
 
 
+WARM_FLOOR = 0.03  # a warm start's slacks and multipliers at least this share of their scale
+
+
 class _QP(NamedTuple):
     """One Gauss–Newton model ``‖r + A δ‖² + λ‖δ‖²`` over ``lo ≤ C δ ≤ hi``, as the active-set rounds use it."""
 
@@ -666,8 +671,8 @@ class _QP(NamedTuple):
     hi: np.ndarray
     g0: np.ndarray  # (B, n) ½∇ at δ = 0, Aᵀr
     H: np.ndarray  # (B, n, n) AᵀA + λI
-    R0: np.ndarray  # (B, n, n) A = Q₀R₀
-    b0: np.ndarray  # (B, n) Q₀ᵀr
+    R0: np.ndarray | None  # (B, n, n) A = Q₀R₀ (for the rounds only)
+    b0: np.ndarray | None  # (B, n) Q₀ᵀr
     sqrt_damping: float
     rel: float  # activity and blocking tolerance (relative)
     release_tol: float  # multiplier release tolerance (relative)
@@ -685,11 +690,14 @@ class _NumpySolver:
     * where no limit blocks the free step ``−H⁻¹g₀`` (the usual case on smooth paths), that step is the
       answer, taken without any round;
     * else an interior-point solve of the same model names the limits active at its minimiser
-      (:meth:`_interior_point`, Mehrotra's method: 7–20 iterations of one ``n × n`` inverse each on the step
-      path), and the primal active-set rounds of the reference start from that working set (:meth:`_crash`)
-      instead of ``δ = 0``: usually one round confirms it (every multiplier rightly signed), where the reference adds
-      one limit per round (up to 2·H_u·6 of them at a raw step of the reference). A misjudged limit only
-      costs rounds: the rounds, as the reference's, end at the exact constrained minimiser;
+      (:meth:`_interior_point`, Mehrotra's method: 6–20 Newton steps of one ``n × n`` inverse each on the
+      step path, started from the previous solve's slacks and multipliers where there was one), and a
+      range-space check confirms that set (:meth:`_verify`: the set's minimiser, with one step of iterative
+      refinement, meets every other limit and every multiplier is rightly signed, the KKT conditions). Where
+      the check fails (degenerate limits; none of the 104 such steps of the step path), the primal
+      active-set rounds of the reference start from the named set (:meth:`_crash`) instead of ``δ = 0``,
+      where the reference adds one limit per round (up to 2·H_u·6 of them at a raw step of the reference),
+      and end, as the reference's, at the exact constrained minimiser;
     * each round's least squares is on ``R₀`` (``A = Q₀R₀`` once per iteration; ``H_u·6`` rows instead of
       ``A``'s), by QR (the reference: ``torch.linalg.lstsq``), and a working set's system on its rows only.
 
@@ -697,7 +705,7 @@ class _NumpySolver:
     result). Both agree to rounding (``tests/test_fast_solver.py``: 1e−10 in U, Ŷ and J, the same active
     limits, iterations and convergence flags, on random problems with binding box, rate and output limits,
     B = 1 and B > 1, fixed legs, both solvers, arrays and ARX; and the interior-point method's active set
-    equal to the reference minimiser's on steps where most limits bind).
+    equal to the reference minimiser's on steps where most limits bind, with a warm start and without).
     """
 
     def __init__(self, problem: NMPCProblem) -> None:
@@ -726,6 +734,7 @@ class _NumpySolver:
         live = np.tile(self.use, 2) & np.isfinite(np.concatenate([self.lower, self.upper]))  # limits that can bind
         G = np.concatenate([self.C, -self.C])[live]
         self._inequalities = (G, np.ascontiguousarray(G.T), live)  # the interior-point method's G δ − h ≥ 0
+        self.warm_start: np.ndarray | None = None  # the last interior-point solve's (s, z), (B, 2k)
 
     @staticmethod
     def of(problem: NMPCProblem) -> "_NumpySolver":
@@ -868,25 +877,28 @@ class _NumpySolver:
 
     def active_set_step(self, U, r, A, u_prev, rounds):
         """:meth:`NMPCProblem._active_set_step`'s minimiser: the free step where no limit blocks it, else the
-        rounds from the interior-point crash (class doc)."""
+        working set that the interior-point method names, verified, or the rounds from there (class doc)."""
         p = self.problem
         batch, n = A.shape[0], A.shape[-1]
-        dt = A.dtype
         Uf = U.reshape(batch, n)
         lo, hi = self._step_bounds(Uf, u_prev)
-        rel, release_tol = _tolerances(dt)
-        tol = rel * (1.0 + np.maximum(np.abs(Uf).max(1), np.abs(u_prev).max(1))[:, None])  # activity, N
+        rel, release_tol = _tolerances(A.dtype)
         At = A.transpose(0, 2, 1)
         g0 = (At @ r[..., None])[..., 0]
         H = At @ A + p.damping * self.eye
         free = -np.linalg.solve(H, g0[..., None])[..., 0]  # the model's minimiser with no limit
         if not self._blocks(free, lo, hi, rel):  # feasible: the constrained minimiser too
+            self.warm_start = None
             return self.project(U + free.reshape(U.shape), u_prev) - U
-        # ‖r + A δ‖² = ‖Q₀ᵀr + R₀ δ‖² + const (A = Q₀R₀): each round's least squares on R₀ (n rows), not A
-        Q0, R0 = np.linalg.qr(A)
-        qp = _QP(lo, hi, g0, H, R0, (Q0.transpose(0, 2, 1) @ r[..., None])[..., 0], math.sqrt(p.damping), rel, release_tol)
-        state, delta, c = self._crash(qp, tol)
-        delta = self._rounds(qp, state, delta, c, rounds)
+        qp = _QP(lo, hi, g0, H, None, None, math.sqrt(p.damping), rel, release_tol)
+        delta, found = self._interior_point(qp, free)
+        if delta is None:  # no set verified (degenerate limits): the reference's rounds, from the one found
+            # ‖r + A δ‖² = ‖Q₀ᵀr + R₀ δ‖² + const (A = Q₀R₀): each round's least squares on R₀ (n rows), not A
+            Q0, R0 = np.linalg.qr(A)
+            qp = qp._replace(R0=R0, b0=(Q0.transpose(0, 2, 1) @ r[..., None])[..., 0])
+            tol = rel * (1.0 + np.maximum(np.abs(Uf).max(1), np.abs(u_prev).max(1))[:, None])  # activity, N
+            state, delta, c = self._crash(qp, found, tol)
+            delta = self._rounds(qp, state, delta, c, rounds)
         return self.project(U + delta.reshape(U.shape), u_prev) - U
 
     def _rounds(self, qp: "_QP", state, delta, c, rounds):
@@ -939,13 +951,12 @@ class _NumpySolver:
         block = ratio.argmin(1)
         return q, block, ratio[np.arange(q.shape[0]), block]
 
-    def _crash(self, qp: "_QP", tol: np.ndarray):
-        """A feasible start near the solution for :meth:`_rounds`: the limits that an interior-point solve of
-        the model finds active (:meth:`_interior_point`), kept independent; from ``δ = 0`` the step moves
-        towards that set's minimiser as far as it stays feasible, and works on the limits of the set at their
-        bound there (all of them where it got there), and on the one that stopped it.
-        Returns ``(state, delta, c)``, ``c = C δ``."""
-        found = self._independent(self._interior_point(qp))
+    def _crash(self, qp: "_QP", found: np.ndarray, tol: np.ndarray):
+        """A feasible start near the solution for :meth:`_rounds`: the limits ``found`` active (B, 2n), kept
+        independent; from ``δ = 0`` the step moves towards that set's minimiser as far as it stays feasible, and
+        works on the limits of the set at their bound there (all of them where it got there), and on the one
+        that stopped it. Returns ``(state, delta, c)``, ``c = C δ``."""
+        found = self._independent(found)
         target = self._minimiser(qp, found)[0]
         q, block, alpha = self._first_block(qp, found, target, np.zeros_like(qp.lo))
         alpha = np.minimum(alpha, 1.0)[:, None]
@@ -962,62 +973,150 @@ class _NumpySolver:
         rhs = -(Q1[:, :n].transpose(0, 2, 1) @ b[..., None])
         return np.linalg.solve(R1, rhs)[..., 0]
 
-    def _interior_point(self, qp: "_QP", iterations: int = 40) -> np.ndarray:
-        """The limits active at the minimiser of the model ``½δᵀHδ + g₀ᵀδ`` over ``lo ≤ C δ ≤ hi`` (B, 2n; −1 at
-        the lower bound, +1 at the upper one), by a primal–dual interior-point method.
+    def _range_space(self, qp: "_QP", free: np.ndarray) -> tuple[np.ndarray, ...]:
+        """What the minimiser on any working set needs (:meth:`_verify`): ``H⁻¹``, ``F = C H⁻¹`` (B, 2n, n),
+        ``M = F Cᵀ`` (B, 2n, 2n), the free step ``−H⁻¹g₀`` and ``C`` times it."""
+        Hi = np.linalg.inv(qp.H)
+        F = self.C @ Hi  # (H symmetric: F = (H⁻¹Cᵀ)ᵀ)
+        return Hi, F, F @ self.C.T, free, free @ self.C.T
+
+    def _verify(self, qp: "_QP", space: tuple[np.ndarray, ...], state: np.ndarray):
+        """Whether the working set ``state`` (B, 2n; independent) is the one active at the constrained minimiser.
+
+        Its minimiser by the range-space equations: ``δ = δ_free − F_Wᵀλ`` with ``M_WW λ = C_W δ_free − b_W``
+        (``b_W`` the working limits' bounds; ``M_WW`` positive definite for independent rows), where
+        ``∇ = −C_Wᵀλ``, and one step of iterative refinement on that KKT system (``M`` squares the condition of
+        ``A``, which the reference's least squares sees). The set is right where that step meets every other
+        limit (to the blocking tolerance) and every multiplier is rightly signed (``state·λ ≥ 0``, to the
+        release tolerance of the rounds): the KKT conditions, so ``δ`` is the unique minimiser. Returns
+        ``(δ, ok (B,), corrected set)``: the set without its wrongly signed limits and with the violated ones,
+        one primal–dual active-set update."""
+        Hi, F, M, free, Cf = space
+        batch = state.shape[0]
+        work = state != 0
+        size = int(work.sum(1).max())
+        lam = np.zeros_like(qp.lo)
+        bound = np.where(state < 0, qp.lo, qp.hi)
+        if size == 0:
+            delta = free
+        else:
+            rows = np.arange(batch)[:, None]
+            order = np.argsort(~work, axis=1, kind="stable")[:, :size]  # (B, w): the working rows first
+            Mw, Fw, Cw = M[rows[..., None], order[:, :, None], order[:, None, :]], F[rows, order], self.C[order]
+            rhs, bw = (Cf - bound)[rows, order], bound[rows, order]
+            valid = work[rows, order]
+            if not _every(valid):  # pad the smaller sets of the batch with decoupled unit rows
+                vf = valid.astype(Mw.dtype)
+                Mw *= vf[:, :, None] * vf[:, None, :]
+                Mw[:, np.arange(size), np.arange(size)] += 1.0 - vf
+                rhs, bw, Fw, Cw = rhs * vf, bw * vf, Fw * vf[..., None], Cw * vf[..., None]
+            Mi = np.linalg.inv(Mw)
+            lw = (Mi @ rhs[..., None])[..., 0]
+            delta = free - (lw[:, None, :] @ Fw)[:, 0]
+            # refinement: the residuals of H δ + C_Wᵀλ = −g₀ and C_W δ = b_W, and the correction they call for
+            r1 = qp.g0 + (delta[:, None, :] @ qp.H)[:, 0] + (lw[:, None, :] @ Cw)[:, 0]
+            r2 = (Cw @ delta[..., None])[..., 0] - bw
+            dl = (Mi @ (r2 - (Fw @ r1[..., None])[..., 0])[..., None])[..., 0]
+            delta = delta - (r1[:, None, :] @ Hi)[:, 0] - (dl[:, None, :] @ Fw)[:, 0]
+            lam[rows, order] = lw + dl
+        c = delta @ self.C.T
+        eps = qp.rel * (1.0 + np.abs(delta).max(1, keepdims=True))
+        over, under = c > qp.hi + eps, c < qp.lo - eps
+        violated = (over | under) & ~work & self.use
+        grad = qp.g0 + (delta[:, None, :] @ qp.H)[:, 0]
+        wrong = state * lam < -qp.release_tol * (1.0 + np.abs(grad).max(1, keepdims=True))
+        ok = ~(violated | wrong).any(1)
+        if _every(ok):
+            return delta, ok, state
+        corrected = np.where(violated, np.where(under, -1, 1), np.where(wrong, 0, state))
+        return delta, ok, self._independent(corrected)
+
+    def _interior_point(self, qp: "_QP", free: np.ndarray, iterations: int = 40, corrections: int = 2):
+        """The constrained minimiser of the model ``½δᵀHδ + g₀ᵀδ`` over ``lo ≤ C δ ≤ hi``, by a primal–dual
+        interior-point method that names the active limits and the range-space check that confirms them.
 
         Mehrotra's predictor–corrector on ``G δ − h = s ≥ 0`` (the finite bounds of the optimised legs:
-        ``C δ − lo``, then ``hi − C δ``) with multipliers ``z ≥ 0``. It starts from ``δ = 0`` with the slacks
-        and multipliers of the affine step from ``s = z = 1``, shifted positive and balanced (the start of
-        Gertz and Wright's OOQP: 10.7 iterations on average on the step path, against 12.4 from
-        ``max(1, ·)``), and steps 0.99 of the way to the boundary. It stops once the duality gap is below
-        ``1e−8`` of the model's scale and the bounds are met to ``1e−9`` (or after ``iterations``). A limit
-        counts as active where its multiplier exceeds its slack; the active-set rounds that follow settle any
-        misjudged one (degenerate limits, where both vanish)."""
+        ``C δ − lo``, then ``hi − C δ``) with multipliers ``z ≥ 0``, from ``δ = 0``. Cold, it starts from the
+        slacks and multipliers of the affine step from ``s = z = 1``, shifted positive and balanced (the start
+        of Gertz and Wright's OOQP). Warm (:attr:`warm_start`, the last solve's ``(s, z)`` where it had the
+        same size: consecutive steps of a saturated loop share most active limits), the slacks are the room at
+        ``δ = 0`` and the multipliers the last ones, each floored at ``WARM_FLOOR`` of its scale: 7.6 Newton
+        steps on average on the step path instead of 10.7, and at most 17 instead of 20. It steps 0.99 of the
+        way to the boundary and scales the residuals by ``1 − α`` after each step (the Newton equations are
+        linear), until the duality gap is below ``1e−8`` of the model's scale and the bounds are met to
+        ``1e−9`` (or after ``iterations``). A limit counts as active where its multiplier exceeds its slack;
+        that set is checked (:meth:`_verify`), then, where it fails, up to ``corrections`` primal–dual updates
+        of it. Returns ``(δ, None)`` where every row's set passed, else ``(None, the named set)`` (B, 2n; −1
+        at a lower bound, +1 at an upper one) for the rounds."""
         G, Gt, live = self._inequalities
         h = np.concatenate([qp.lo, -qp.hi], 1)[:, live]
         batch, k = h.shape
-        x = np.zeros_like(qp.g0)
-        s, z = np.ones_like(h), np.ones_like(h)
+        space = self._range_space(qp, free)
+        v = np.ones((batch, 2 * k), dtype=h.dtype)  # s, then z
+        d, ratio = np.empty_like(v), np.empty_like(v)  # (ds, dz), the step lengths to the boundary
+        s, z, ds, dz = v[:, :k], v[:, k:], d[:, :k], d[:, k:]
         gap_tol = 1e-8 * (1.0 + np.abs(qp.g0).max(1) * (1.0 + np.abs(h).max(1)))
         bound_tol = 1e-9 * (1.0 + np.abs(h).max(1, keepdims=True))
+        warm, first = self.warm_start, 0
+        if warm is not None and warm.shape == v.shape:  # the last solve's slacks and multipliers, floored
+            np.maximum(-h, WARM_FLOOR * (1.0 + np.abs(h).max(1, keepdims=True)), out=s)  # (−h: the room at δ = 0)
+            np.maximum(warm[:, k:], WARM_FLOOR * warm[:, k:].max(1, keepdims=True), out=z)
+            first = 1
+        rd, rp = qp.g0 - z @ G, -s - h  # the dual and primal residuals at δ = 0
 
-        def length(ds, dz):  # the longest step (≤ 1) keeping s, z ≥ 0
-            d, ratio = np.concatenate([ds, dz], 1), np.ones((batch, 2 * k), dtype=h.dtype)
-            np.divide(np.concatenate([s, z], 1), -d, out=ratio, where=d < 0)
-            return np.minimum(ratio.min(1), 1.0)[:, None]
+        def state_of(mask):  # the named set in the (B, 2n) convention
+            active = np.zeros((batch, live.size), dtype=np.int64)
+            active[:, live] = mask
+            return self._independent(active[:, live.size // 2 :] - active[:, : live.size // 2])
 
-        for it in range(iterations):
-            rd = (qp.H @ x[..., None])[..., 0] + qp.g0 - z @ G  # dual residual
-            rp = x @ Gt - s - h  # primal residual
+        def direction(base):  # the Newton step d = (ds, dz) where (S Z e − target)/s + W rp = base, W = Z S⁻¹
+            Gdx = ((-rd - base @ G)[:, None, :] @ K)[:, 0] @ Gt  # G dx
+            np.add(Gdx, rp, out=ds)
+            np.multiply(w, Gdx, out=dz)
+            np.add(dz, base, out=dz)
+            np.negative(dz, out=dz)
+
+        def length():  # the longest step (≤ 1) along d keeping s, z ≥ 0, (B, 1)
+            ratio.fill(1.0)
+            np.divide(v, -d, out=ratio, where=d < 0)
+            return ratio.min(1, keepdims=True)
+
+        for it in range(first, iterations):
             gap = np.einsum("bi,bi->b", s, z)
             if it and _every(gap <= gap_tol) and _every(np.abs(rp) <= bound_tol):
                 break
-            K = np.linalg.inv(qp.H + (Gt * (z / s)[:, None, :]) @ G)
-
-            def direction(rc):  # the Newton step for the complementarity residual rc = S Z e − target
-                dx = (K @ (-rd - ((rc + z * rp) / s) @ G)[..., None])[..., 0]
-                ds = dx @ Gt + rp
-                return dx, ds, -(rc + z * ds) / s
-
-            sz = s * z
-            dx, ds, dz = direction(sz)  # the affine predictor
+            w = z / s
+            K = np.linalg.inv(qp.H + (Gt * w[:, None, :]) @ G)
+            base = z + w * rp  # the affine predictor: target 0
+            direction(base)
             if it == 0:  # the start: the affine step's slacks and multipliers, shifted positive and balanced
-                s, z = s + ds, z + dz
+                v += d
                 s += np.maximum(-1.5 * s.min(1, keepdims=True), 0.0)
                 z += np.maximum(-1.5 * z.min(1, keepdims=True), 0.0)
                 sz = np.einsum("bi,bi->b", s, z)[:, None]
                 s, z = s + 0.5 * sz / z.sum(1, keepdims=True), z + 0.5 * sz / s.sum(1, keepdims=True)
+                v = np.concatenate([s, z], 1)
+                s, z = v[:, :k], v[:, k:]
+                rd, rp = qp.g0 - z @ G, -s - h
                 continue
-            a = length(ds, dz)
-            mu = gap / k
-            sigma = (np.einsum("bi,bi->b", s + a * ds, z + a * dz) / k / np.maximum(mu, 1e-300)) ** 3
-            dx, ds, dz = direction(sz + ds * dz - (sigma * mu)[:, None])  # the centred corrector
-            a = 0.99 * length(ds, dz)
-            x, s, z = x + a * dx, s + a * ds, z + a * dz
-        active = np.zeros((batch, live.size), dtype=np.int64)
-        active[:, live] = z > s
-        return active[:, live.size // 2 :] - active[:, : live.size // 2]
+            a = length()
+            step = v + a * d
+            sigma_mu = (np.einsum("bi,bi->b", step[:, :k], step[:, k:]) / np.maximum(gap, 1e-300)) ** 3 * gap / k
+            direction(base + (ds * dz - sigma_mu[:, None]) / s)  # the centred corrector
+            a = 0.99 * length()
+            v += a * d
+            shrink = 1.0 - a
+            rd, rp = rd * shrink, rp * shrink
+        self.warm_start = v
+        state = found = state_of(z > s)
+        out, solved = np.zeros_like(qp.g0), np.zeros(batch, dtype=bool)
+        for _ in range(1 + corrections):  # the rows whose set passes are solved
+            delta, ok, state = self._verify(qp, space, state)
+            out = np.where((ok & ~solved)[:, None], delta, out)
+            solved |= ok
+            if _every(solved):
+                return out, None
+        return None, found
 
     def _step_bounds(self, Uf: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Bounds ``lo ≤ 0 ≤ hi`` (B, 2n) of ``C δ`` at the plan ``Uf (B, n)``: the rates' room about
