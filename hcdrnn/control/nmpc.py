@@ -529,7 +529,7 @@ class NMPCController:
             raise ConfigError(f"disturbance_profile must be one of {sorted(profiles)}, got {disturbance_profile!r}")
         self.prehistory = prehistory
         self.disturbance_gain = float(disturbance_gain)
-        self._profile = profiles[disturbance_profile]  # c_k, (H_p,)
+        self._profile = profiles[disturbance_profile].numpy()  # c_k, (H_p,)
         alpha = torch.as_tensor(reference_smoothing, dtype=problem.dtype).reshape(-1)  # (1,) or (B,)
         if alpha.numel() == 0 or not bool(((alpha >= 0) & (alpha < 1)).all()):
             raise ConfigError(f"reference_smoothing must lie in [0, 1) (a number or one per row), got {reference_smoothing}")
@@ -543,45 +543,53 @@ class NMPCController:
         self.problem.predictor.reset(batch)
         _NumpySolver.of(self.problem).warm_start = None  # each run starts the interior point cold
         self._prime_pending = self.prehistory is not None  # primed at the first step (the batch is known then)
-        self._plan: Tensor | None = None  # (B, H_u, 6) last plan (or the hold)
-        self._last: Tensor | None = None  # (B, 6) forces returned last
+        self._plan: np.ndarray | None = None  # (B, H_u, 6) last plan (or the hold)
+        self._last: np.ndarray | None = None  # (B, 6) forces returned last
         self.output_violations = 0  # predicted output-bound violations, summed over steps
         self.fallbacks = 0  # batch rows that held u(t−1) instead of the solution, summed over steps
         self.disturbance: Tensor | None = None  # (B, 6) the estimate d(t) (disturbance_gain > 0)
-        self._predicted: Tensor | None = None  # (B, 6) ŷ(t+1|t) of the last solve (NaN: none)
+        self._predicted: np.ndarray | None = None  # (B, 6) ŷ(t+1|t) of the last solve (NaN: none)
 
-    def _previous_force(self, measurement: Measurement) -> Tensor:
+    def _previous_force(self, measurement: Measurement) -> np.ndarray:
+        """``u(t−1)`` (B, 6) put inside the box: the measurement's ``last_forces``, its non-finite entries the forces
+        returned last (at the first step after ``reset``, ``initial_force`` if given); the map of
+        :meth:`NMPCProblem.clip_previous`, in NumPy."""
         p = self.problem
         if self._last is None and self.initial_force is not None:
-            u = torch.as_tensor(self.initial_force, dtype=p.dtype).expand_as(measurement.last_forces)
+            u = to_numpy(torch.as_tensor(self.initial_force, dtype=p.dtype).expand_as(measurement.last_forces))
         else:
-            u = measurement.last_forces.detach().to(p.dtype)
+            u = to_numpy(measurement.last_forces, p.dtype)
             if self._last is not None:
-                u = torch.where(torch.isfinite(u), u, self._last)
-        return p.clip_previous(u.reshape(-1, 6))
+                u = np.where(np.isfinite(u), u, self._last)
+        u = u.reshape(-1, 6)
+        if not _every(np.isfinite(u)):
+            u = np.nan_to_num(u, nan=0.0)  # as torch.nan_to_num: NaN to 0, ±inf to the largest finite numbers
+        npy = _NumpySolver.of(p)
+        return np.minimum(np.maximum(u, npy.u_min), npy.u_max)
 
-    def _targets(self, measurement: Measurement, reference: ReferenceWindow) -> Tensor:
+    def _targets(self, measurement: Measurement, reference: ReferenceWindow) -> np.ndarray:
         """``R(t+1) … R(t+H_p)`` (B, H_p, 6): the path, or its reference trajectory (``reference_smoothing``)."""
         p = self.problem
-        w = reference.pose[:, : p.hp + 1].to(p.dtype)  # (B, H_p + 1, 6), row 0 at t
+        w = to_numpy(reference.pose, p.dtype)[:, : p.hp + 1]  # (B, H_p + 1, 6), row 0 at t
         alpha = self.reference_smoothing
-        if not bool(alpha.any()):
+        if not _some(to_numpy(alpha)):
             return w[:, 1:]
-        error = w[:, 0] - measurement.pose.detach().to(p.dtype).reshape(-1, 6)  # w(t) − y(t), (B, 6)
-        error = torch.where(torch.isfinite(error), error, torch.zeros((), dtype=p.dtype))
-        decay = alpha[:, None] ** torch.arange(1, p.hp + 1, dtype=p.dtype)  # α^k, (1 or B, H_p)
+        error = w[:, 0] - to_numpy(measurement.pose, p.dtype).reshape(-1, 6)  # w(t) − y(t), (B, 6)
+        error = np.where(np.isfinite(error), error, 0.0)
+        decay = to_numpy(alpha[:, None] ** torch.arange(1, p.hp + 1, dtype=p.dtype))  # α^k, (1 or B, H_p)
         return w[:, 1:] - decay[..., None] * error[:, None, :]
 
-    def _estimate(self, measurement: Measurement) -> Tensor:
+    def _estimate(self, measurement: Measurement) -> np.ndarray:
         """``d(t)`` (B, 6) from the filtered one-step prediction error; rows without a valid error keep theirs."""
-        y = measurement.pose.detach().to(self.problem.dtype).reshape(-1, 6)
+        y = to_numpy(measurement.pose, self.problem.dtype).reshape(-1, 6)
         if self.disturbance is None:
-            self.disturbance = torch.zeros_like(y)
+            self.disturbance = torch.zeros(y.shape, dtype=self.problem.dtype)
+        d = to_numpy(self.disturbance)
         if self._predicted is not None:
-            e = y - self._predicted
-            new = self.disturbance + self.disturbance_gain * (e - self.disturbance)
-            self.disturbance = torch.where(torch.isfinite(new), new, self.disturbance)
-        return self.disturbance
+            new = d + self.disturbance_gain * ((y - self._predicted) - d)
+            d = np.where(np.isfinite(new), new, d)
+            self.disturbance = torch.from_numpy(d)
+        return d
 
     def step(self, measurement: Measurement, reference: ReferenceWindow) -> tuple[Tensor, StepInfo]:
         start = time.perf_counter()
@@ -594,48 +602,52 @@ class NMPCController:
             p.predictor.prime(*self.prehistory)
             self._prime_pending = False
         try:
-            p.predictor.observe(measurement, u_prev)
+            previous = torch.from_numpy(u_prev)
+            p.predictor.observe(measurement, previous)
             R = self._targets(measurement, reference)  # (B, H_p, 6) targets R(t+1) … R(t+H_p)
             if self.disturbance_gain > 0:
                 R = R - self._profile[:, None] * self._estimate(measurement)[:, None, :]
-            warm = None if self._plan is None else torch.cat([self._plan[:, 1:], self._plan[:, -1:]], dim=1)
-            result = p.solve(R, u_prev, warm)
-            finite = lambda x: np.isfinite(x.detach().numpy().reshape(batch, -1)).all(1)  # noqa: E731
-            ok = (finite(measurement.pose) & finite(measurement.pose_dot) & finite(R) & finite(result.U)
-                  & finite(result.Y) & finite(result.cost))
+            warm = None if self._plan is None else torch.from_numpy(np.concatenate([self._plan[:, 1:], self._plan[:, -1:]], 1))
+            result = p.solve(torch.from_numpy(R), previous, warm)
+            ok = _finite_rows(batch, measurement.pose, measurement.pose_dot, R, result.U, result.Y, result.cost)
         except NUMERICAL_FAILURES as exc:  # the numbers failed: hold the last feasible input
             error = f"{type(exc).__name__}: {exc}"
         # the rest in NumPy (the same operations as NMPCProblem.project and expand, a few µs each)
         npy = _NumpySolver.of(p)
-        up = u_prev.numpy()
-        hold = np.repeat(up[:, None], p.hu, 1)
-        plan = hold if result is None else np.where(ok[:, None, None], result.U.detach().numpy(), hold)
-        plan = npy.project(plan, up)  # belt and braces: inside the box and rate set whatever happened
+        if result is not None and _every(ok):
+            plan = to_numpy(result.U)
+        else:
+            hold = np.repeat(u_prev[:, None], p.hu, 1)
+            plan = hold if result is None else np.where(ok[:, None, None], to_numpy(result.U), hold)
+        plan = npy.project(plan, u_prev)  # belt and braces: inside the box and rate set whatever happened
         try:
             p.predictor.commit(torch.from_numpy(plan[:, npy.idx]))
         except NUMERICAL_FAILURES as exc:  # pragma: no cover - a predictor whose state update failed numerically
             error = error or f"{type(exc).__name__}: {exc}"
-        plan = torch.from_numpy(plan)
-        forces = plan[:, 0]
-        self._plan, self._last = plan, forces
+        self._plan, self._last = plan, plan[:, 0]
         if self.disturbance_gain > 0:  # ŷ(t+1|t) of the plan applied, for the next step's error
-            nan = np.full((batch, 6), math.nan, dtype=up.dtype)
-            self._predicted = torch.from_numpy(
-                nan if result is None else np.where(ok[:, None], result.Y[:, 0].detach().numpy(), nan))
+            self._predicted = (np.full((batch, 6), math.nan, dtype=u_prev.dtype) if result is None
+                               else np.where(ok[:, None], to_numpy(result.Y)[:, 0], math.nan))
         if result is not None:
             self.output_violations += result.output_violations
-        bad = int((~ok).sum())
+        bad = batch - np.count_nonzero(ok)
         self.fallbacks += bad
         info = StepInfo(
             solve_time=time.perf_counter() - start,
             iterations=0 if result is None else result.iterations,
-            converged=bad == 0 and result is not None and bool(result.converged.all()),
+            converged=bad == 0 and result is not None and _every(to_numpy(result.converged)),
             fallback=bad > 0,
             extra={"fallback_rows": bad, "error": error,
                    "cost": None if result is None else result.cost.detach(),
                    "output_violations": 0 if result is None else result.output_violations},
         )
-        return forces, info
+        return torch.from_numpy(plan[:, 0]), info
+
+
+def _finite_rows(batch: int, *arrays: Tensor | np.ndarray) -> np.ndarray:
+    """(B,) bool: the rows in which every entry of every one of ``arrays`` (leading axis B) is finite."""
+    rows = [(to_numpy(x) if isinstance(x, Tensor) else x).reshape(batch, -1) for x in arrays]
+    return np.isfinite(np.concatenate(rows, 1)).all(1)
 
 
 def _every(x: np.ndarray) -> bool:

@@ -45,6 +45,7 @@ from hcdrnn.errors import ConfigError
 from hcdrnn.plant.dynamics import forward_dynamics
 from hcdrnn.plant.params import StewartParams
 from hcdrnn.plant.simulate import check_dt, rk4_step
+from hcdrnn.shapes import to_numpy
 
 __all__ = ["ArrayPredictor", "HistoryModelPredictor", "LinearPredictor", "PlantPredictor", "Predictor", "fit_arx"]
 
@@ -81,9 +82,15 @@ class Predictor(Protocol):
 
 
 # --------------------------------------------------------------------------------- helpers
-def _finite_or(x: Tensor, fallback: Tensor) -> Tensor:
+def _finite_or(x: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     """``x`` with its non-finite entries replaced by ``fallback`` (broadcast)."""
-    return torch.where(torch.isfinite(x), x, fallback.expand_as(x))
+    return np.where(np.isfinite(x), x, fallback)
+
+
+def _shifted(hist: Tensor, x: np.ndarray) -> Tensor:
+    """``hist (B, L, 6)`` without its oldest row, ``x (B, 6)`` appended (its non-finite entries: the newest row's)."""
+    h = to_numpy(hist)
+    return torch.from_numpy(np.concatenate([h[:, 1:], _finite_or(x, h[:, -1])[:, None]], 1))
 
 
 class _HistoryPredictor:
@@ -136,30 +143,29 @@ class _HistoryPredictor:
         return poses.expand(shape), forces.expand(shape)
 
     def _push(self, measurement: Measurement, last_force: Tensor) -> None:
-        y = measurement.pose.detach().to(self.dtype).reshape(-1, 6)  # (B, 6)
-        u = last_force.detach().to(self.dtype).reshape(-1, 6)  # (B, 6)
+        """Append ``y(t)`` and ``u(t−1)`` to the histories (built in NumPy: a handful of small copies)."""
+        y = to_numpy(measurement.pose, self.dtype).reshape(-1, 6)  # (B, 6)
+        u = to_numpy(last_force, self.dtype).reshape(-1, 6)  # (B, 6)
         if self.pose_hist is None:
-            y = _finite_or(y, torch.zeros((), dtype=self.dtype))
-            u = _finite_or(u, torch.zeros((), dtype=self.dtype))
-            self.pose_hist = y.unsqueeze(1).repeat(1, self.n_y, 1)
-            self.force_hist = u.unsqueeze(1).repeat(1, self.n_u - 1, 1)
+            y, u = _finite_or(y, np.zeros_like(y)), _finite_or(u, np.zeros_like(u))
+            self.pose_hist = torch.from_numpy(np.repeat(y[:, None], self.n_y, 1))
+            self.force_hist = torch.from_numpy(np.repeat(u[:, None], self.n_u - 1, 1))
             return
-        y = _finite_or(y, self.pose_hist[:, -1])
-        u = _finite_or(u, self.force_hist[:, -1] if self.n_u > 1 else torch.zeros((), dtype=self.dtype))
-        self.pose_hist = torch.cat([self.pose_hist[:, 1:], y.unsqueeze(1)], dim=1)
+        self.pose_hist = _shifted(self.pose_hist, y)
         if self.n_u > 1:
-            self.force_hist = torch.cat([self.force_hist[:, 1:], u.unsqueeze(1)], dim=1)
+            self.force_hist = _shifted(self.force_hist, u)
 
     def commit(self, forces: Tensor) -> None:
-        self.plan = forces.detach().to(self.dtype).clone()
+        self.plan = torch.from_numpy(np.array(to_numpy(forces, self.dtype)))  # a copy
 
     def _applied_plan(self, last_force: Tensor) -> Tensor:
         """The previous step's plan with row 0 replaced by the force actually applied, (B, H_p, 6)."""
-        u = _finite_or(last_force.detach().to(self.dtype).reshape(-1, 6), self.force_hist[:, -1]
-                       if self.force_hist is not None and self.n_u > 1 else torch.zeros((), dtype=self.dtype))
-        plan = u.unsqueeze(1).repeat(1, self.hp, 1) if self.plan is None else self.plan.clone()
+        u = to_numpy(last_force, self.dtype).reshape(-1, 6)
+        u = _finite_or(u, to_numpy(self.force_hist)[:, -1] if self.force_hist is not None and self.n_u > 1
+                       else np.zeros_like(u))
+        plan = np.repeat(u[:, None], self.hp, 1) if self.plan is None else np.array(to_numpy(self.plan))
         plan[:, 0] = u
-        return plan
+        return torch.from_numpy(plan)
 
 
 # --------------------------------------------------------------------------------- adapters
@@ -350,11 +356,10 @@ class PlantPredictor:
         self.qd: Tensor | None = None  # (B, 6)
 
     def observe(self, measurement: Measurement, last_force: Tensor) -> None:
-        q = measurement.pose.detach().to(self.dtype).reshape(-1, 6)
-        qd = measurement.pose_dot.detach().to(self.dtype).reshape(-1, 6)
-        zero = torch.zeros((), dtype=self.dtype)
-        self.q = _finite_or(q, zero if self.q is None else self.q)
-        self.qd = _finite_or(qd, zero if self.qd is None else self.qd)
+        q = to_numpy(measurement.pose, self.dtype).reshape(-1, 6)
+        qd = to_numpy(measurement.pose_dot, self.dtype).reshape(-1, 6)
+        self.q = torch.from_numpy(_finite_or(q, np.zeros_like(q) if self.q is None else to_numpy(self.q)))
+        self.qd = torch.from_numpy(_finite_or(qd, np.zeros_like(qd) if self.qd is None else to_numpy(self.qd)))
 
     def predict(self, forces: Tensor, stages: list | None = None) -> Tensor:
         q, qd, out = self.q, self.qd, []
