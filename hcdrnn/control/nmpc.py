@@ -647,7 +647,8 @@ class NMPCController:
 def _finite_rows(batch: int, *arrays: Tensor | np.ndarray) -> np.ndarray:
     """(B,) bool: the rows in which every entry of every one of ``arrays`` (leading axis B) is finite."""
     rows = [(to_numpy(x) if isinstance(x, Tensor) else x).reshape(batch, -1) for x in arrays]
-    return np.isfinite(np.concatenate(rows, 1)).all(1)
+    finite = np.isfinite(np.concatenate(rows, 1))
+    return np.ones(batch, dtype=bool) if _every(finite) else finite.all(1)
 
 
 def _every(x: np.ndarray) -> bool:
@@ -664,6 +665,17 @@ def _some(x: np.ndarray) -> bool:
 def _backtracks(count: int) -> tuple[float, ...]:
     """The line search's step lengths ``1, 1/2, …, 2^−count``."""
     return tuple(0.5**i for i in range(count + 1))
+
+
+@functools.cache
+def _residual_scales(hp6: int, n: int, dtype: np.dtype, y_scale: float, u_scale: float, rho1: float, rho2: float,
+                     rho_y: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per entry of the residual vector ``[e; Δu; w]`` (``hp6``, ``n``, ``hp6`` entries): its part's unit and weight
+    ``√ρ``, (m,) each in ``dtype`` (so that ``r / unit · weight`` is entry by entry the scalars' ``r / y_scale · √ρ₁`` …)."""
+    parts = ((hp6, y_scale, rho1), (n, u_scale, rho2), (hp6, y_scale, rho_y))
+    unit = np.concatenate([np.full(size, scale, dtype=dtype) for size, scale, _ in parts])
+    weight = np.concatenate([np.full(size, math.sqrt(rho), dtype=dtype) for size, _, rho in parts])
+    return unit, weight
 
 
 @functools.cache
@@ -804,24 +816,22 @@ class _NumpySolver:
         return r, ((above > 0) | (below > 0)).reshape(*Y.shape[:-2], -1)
 
     def _residual_vector(self, U, Y, R, u_prev):
-        """``r``, filled part by part in place (the reference's operations in its order), and the output
-        bounds' excesses ``max(Ŷ − y_max, 0)``, ``max(y_min − Ŷ, 0)``."""
+        """``r``, filled part by part in place and then scaled, each entry as the reference scales it (its part's
+        ``/ y_scale · √ρ₁``, ``/ u_scale · √ρ₂``, ``/ y_scale · √ρ_y``), and the output bounds' excesses
+        ``max(Ŷ − y_max, 0)``, ``max(y_min − Ŷ, 0)``."""
         p = self.problem
         lead, hp6, n = Y.shape[:-2], Y.shape[-2] * 6, U.shape[-2] * 6
         r = np.empty((*lead, 2 * hp6 + n), dtype=np.result_type(U, Y, R, u_prev))
         e, du = r[..., :hp6].reshape(Y.shape), r[..., hp6 : hp6 + n].reshape(U.shape)
         w = r[..., hp6 + n :].reshape(Y.shape)
         np.subtract(R, Y, out=e)
-        e /= p.y_scale
-        e *= math.sqrt(p.rho1)
         np.subtract(U[..., :1, :], u_prev[..., None, :], out=du[..., :1, :])
         np.subtract(U[..., 1:, :], U[..., :-1, :], out=du[..., 1:, :])
-        du /= p.u_scale
-        du *= math.sqrt(p.rho2)
         above, below = np.maximum(Y - self.y_max, 0.0), np.maximum(self.y_min - Y, 0.0)
         np.subtract(above, below, out=w)
-        w /= p.y_scale
-        w *= math.sqrt(p.rho_y)
+        scale, weight = _residual_scales(hp6, n, r.dtype, p.y_scale, p.u_scale, p.rho1, p.rho2, p.rho_y)
+        r /= scale
+        r *= weight
         return r, above, below
 
     def cost(self, U, Y, R, u_prev) -> np.ndarray:
