@@ -556,13 +556,14 @@ class NMPCController:
         :meth:`NMPCProblem.clip_previous`, in NumPy."""
         p = self.problem
         if self._last is None and self.initial_force is not None:
-            u = to_numpy(torch.as_tensor(self.initial_force, dtype=p.dtype).expand_as(measurement.last_forces))
+            u = torch.as_tensor(self.initial_force, dtype=p.dtype).expand_as(measurement.last_forces)
         else:
-            u = to_numpy(measurement.last_forces, p.dtype)
+            u = measurement.last_forces
+        u = to_numpy(u, p.dtype).reshape(-1, 6)
+        finite = np.isfinite(u)
+        if not _every(finite):
             if self._last is not None:
-                u = np.where(np.isfinite(u), u, self._last)
-        u = u.reshape(-1, 6)
-        if not _every(np.isfinite(u)):
+                u = np.where(finite, u, self._last)
             u = np.nan_to_num(u, nan=0.0)  # as torch.nan_to_num: NaN to 0, ±inf to the largest finite numbers
         npy = _NumpySolver.of(p)
         return np.minimum(np.maximum(u, npy.u_min), npy.u_max)
@@ -1252,7 +1253,8 @@ class _NumpySolver:
             res = r + (A @ step[..., None])[..., 0]
             pred = cost0 - np.einsum("bi,bi->b", res, res)  # the model's decrease
             cc = self.cost(cand, Yc, R, u_prev)
-            good = np.isfinite(cc) & (pred > 0) & (cost0 - cc >= 1e-4 * pred) & pending
+            decrease = cost0 - cc  # the true decrease
+            good = np.isfinite(cc) & (pred > 0) & (decrease >= 1e-4 * pred) & pending
             if _every(good):
                 U_new, Y_new, J_new = cand, Yc, cc
             elif _some(good):
@@ -1261,7 +1263,7 @@ class _NumpySolver:
             small = np.abs(step).max(1) <= p.tol
             if alpha == 1.0:  # or the model's own step, its decrease as predicted
                 exact = (np.abs(cand - full) <= 1e-12).all((1, 2))
-                small |= exact & (np.abs((cost0 - cc) - pred) <= p.tol * (1 + cost0))
+                small |= exact & (np.abs(decrease - pred) <= p.tol * (1 + cost0))
             step_converged |= good & small
             pending = pending & ~good
             if not _some(pending):
