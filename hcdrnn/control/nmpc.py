@@ -608,8 +608,8 @@ class NMPCController:
             R = self._targets(measurement, reference)  # (B, H_p, 6) targets R(t+1) … R(t+H_p)
             if self.disturbance_gain > 0:
                 R = R - self._profile[:, None] * self._estimate(measurement)[:, None, :]
-            warm = None if self._plan is None else torch.from_numpy(np.concatenate([self._plan[:, 1:], self._plan[:, -1:]], 1))
-            result = p.solve(torch.from_numpy(R), previous, warm)
+            warm = None if self._plan is None else np.concatenate([self._plan[:, 1:], self._plan[:, -1:]], 1)
+            result = p.solve(torch.from_numpy(R), previous, None if warm is None else torch.from_numpy(warm))
             ok = _finite_rows(batch, measurement.pose, measurement.pose_dot, R, result.U, result.Y, result.cost)
         except NUMERICAL_FAILURES as exc:  # the numbers failed: hold the last feasible input
             error = f"{type(exc).__name__}: {exc}"
@@ -652,6 +652,17 @@ def _finite_rows(batch: int, *arrays: Tensor | np.ndarray) -> np.ndarray:
     return np.ones(batch, dtype=bool) if _every(finite) else finite.all(1)
 
 
+@functools.cache
+def _residual_scales(hp6: int, n: int, dtype: np.dtype, y_scale: float, u_scale: float, rho1: float, rho2: float,
+                     rho_y: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per entry of the residual vector ``[e; Δu; w]`` (``hp6``, ``n``, ``hp6`` entries): its part's unit
+    (``y_scale``, ``u_scale``, ``y_scale``) and weight (``√ρ₁``, ``√ρ₂``, ``√ρ_y``), (m,) each in ``dtype``."""
+    parts = ((hp6, y_scale, rho1), (n, u_scale, rho2), (hp6, y_scale, rho_y))
+    unit = np.concatenate([np.full(size, scale, dtype=dtype) for size, scale, _ in parts])
+    weight = np.concatenate([np.full(size, math.sqrt(rho), dtype=dtype) for size, _, rho in parts])
+    return unit, weight
+
+
 def _every(x: np.ndarray) -> bool:
     """``x.all()``, by a count of the nonzero entries (cheaper than a reduction on small arrays)."""
     return np.count_nonzero(x) == x.size
@@ -666,17 +677,6 @@ def _some(x: np.ndarray) -> bool:
 def _backtracks(count: int) -> tuple[float, ...]:
     """The line search's step lengths ``1, 1/2, …, 2^−count``."""
     return tuple(0.5**i for i in range(count + 1))
-
-
-@functools.cache
-def _residual_scales(hp6: int, n: int, dtype: np.dtype, y_scale: float, u_scale: float, rho1: float, rho2: float,
-                     rho_y: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per entry of the residual vector ``[e; Δu; w]`` (``hp6``, ``n``, ``hp6`` entries): its part's unit and weight
-    ``√ρ``, (m,) each in ``dtype`` (so that ``r / unit · weight`` is entry by entry the scalars' ``r / y_scale · √ρ₁`` …)."""
-    parts = ((hp6, y_scale, rho1), (n, u_scale, rho2), (hp6, y_scale, rho_y))
-    unit = np.concatenate([np.full(size, scale, dtype=dtype) for size, scale, _ in parts])
-    weight = np.concatenate([np.full(size, math.sqrt(rho), dtype=dtype) for size, _, rho in parts])
-    return unit, weight
 
 
 @functools.cache
