@@ -31,7 +31,7 @@ def to_numpy(x: torch.Tensor, dtype: torch.dtype | None = None) -> np.ndarray:
     dispatch, which small hot-path conversions would mostly consist of)."""
     if x.requires_grad:
         x = x.detach()
-    if x.device.type != "cpu":
+    if not x.is_cpu:
         x = x.cpu()
     if dtype is not None and x.dtype != dtype:
         x = x.to(dtype)

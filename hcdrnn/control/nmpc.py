@@ -34,10 +34,10 @@ on batch rows being independent and on predictors broadcasting extra leading axe
 **NumPy solvers.** On the fast path (``fast`` and ``fast_solver``, the defaults) the whole solve runs in
 NumPy (:class:`_NumpySolver`): the same algorithms step for step but for the active-set solve, which
 reaches the same minimiser by an interior-point solve and a check of its active set where limits bind
-(class doc); equal to the
-torch methods below (``fast_solver=False``, the reference) to rounding (``tests/test_fast_solver.py``: 1e−10, the same
-active limits); predictors without a fast path use the torch solvers. :class:`NMPCController` does
-its post-solve bookkeeping (finite checks, hold, projection) in NumPy for every predictor.
+(class doc); equal to the torch methods below (``fast_solver=False``, the reference) to rounding
+(``tests/test_fast_solver.py``: 1e−10, the same active limits); predictors without a fast path use the
+torch solvers. :class:`NMPCController` does its bookkeeping around the solve (``u(t−1)``, targets,
+finite checks, hold, projection) in NumPy for every predictor.
 
 **Solvers.**
 
