@@ -23,6 +23,7 @@ NumPy views of its tensors, with the same bits (:mod:`hcdrnn.plant.ops`).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from hcdrnn.errors import ConfigError
@@ -44,6 +45,7 @@ from hcdrnn.plant.kinematics import (
     check_legs,
     euler_rate_matrix,
 )
+from hcdrnn.plant import numpy_path
 from hcdrnn.plant.ops import numpy_ready, ops_of
 from hcdrnn.plant.params import PlantBatch, PlantTensors, StewartParams
 
@@ -171,7 +173,10 @@ def _posed(q, pt: PlantTensors) -> tuple[_Geometry, torch.Tensor]:
 
 
 def _inverse_rows(posed: tuple, qd, qdd, pt: PlantTensors):
-    """Leg forces (B, 6) for batch-last rates and accelerations (6, B) at the poses of ``posed``."""
+    """Leg forces (B, 6) for batch-last rates and accelerations (6, B) at the poses of ``posed``
+    (NumPy arrays: :func:`hcdrnn.plant.numpy_path.inverse_rows`, the same bits)."""
+    if isinstance(qd, np.ndarray):
+        return numpy_path.inverse_rows(posed, qd, qdd, pt)
     geo, jcols = posed
     w = _wrench(geo, pt, *_platform_motion(geo, qd, qdd))
     xp = ops_of(w)
@@ -193,13 +198,10 @@ def _contract(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
     """``Σ_k a_k b_k`` over ``dim`` (broadcasting), added in order from 0 as a batched matmul does.
 
     ``torch.sum`` over a dimension may add in another order when the batch is small, so the terms
-    are added one at a time: the same bits as ``@`` on the (B, n, n) form.
+    are added one at a time (:meth:`~hcdrnn.plant.ops._TorchOps.sum_in_order`): the same bits as
+    ``@`` on the (B, n, n) form.
     """
-    terms = ops_of(a).unbind(a * b, dim)
-    acc = terms[0] + 0.0
-    for t in terms[1:]:
-        acc += t  # in place: ``acc`` is this function's own array
-    return acc
+    return ops_of(a).sum_in_order(a * b, dim)
 
 
 def _jacobian_cols(geo: _Geometry) -> torch.Tensor:
@@ -274,7 +276,10 @@ def _batched(rows, shape: torch.Size) -> torch.Tensor:
 
 
 def _forward_rows(posed: tuple, qd, load, pt: PlantTensors):
-    """Pose acceleration (6, B) for batch-last rates and leg loads (6, B) at the poses of ``posed``."""
+    """Pose acceleration (6, B) for batch-last rates and leg loads (6, B) at the poses of ``posed``
+    (NumPy arrays: :func:`hcdrnn.plant.numpy_path.forward_rows`, the same bits)."""
+    if isinstance(qd, np.ndarray):
+        return numpy_path.forward_rows(posed, qd, load, pt)
     geo, jcols = posed
     xp = ops_of(qd)
     # With p̈ = 0 and η̈ = 0 (so α = Ė η̇): M_x [p̈; α − Ė η̇] = J_xᵀ (F + d) − w0.

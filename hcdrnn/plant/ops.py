@@ -54,6 +54,11 @@ class _TorchOps:
         return x.sum(dim, keepdim=keepdim)
 
     @staticmethod
+    def sum_in_order(x: torch.Tensor, dim: int) -> torch.Tensor:
+        """``(((0 + x_0) + x_1) + …)`` over ``dim``: the terms added one at a time, as a batched matmul adds."""
+        return _add_in_order(x.unbind(dim))
+
+    @staticmethod
     def permute(x: torch.Tensor, *dims: int) -> torch.Tensor:
         return x.permute(*dims)
 
@@ -115,6 +120,14 @@ def cholesky_solve_unrolled(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.stack(x, -1)
 
 
+def _add_in_order(terms):
+    """``(((0 + t_0) + t_1) + …)`` of tensors or arrays of one shape."""
+    acc = terms[0] + 0.0
+    for t in terms[1:]:
+        acc += t  # in place: ``acc`` is this function's own array
+    return acc
+
+
 def _by_torch(fn):
     """``fn`` of torch applied to one or two NumPy arrays (on their memory)."""
     wrap = torch.from_numpy
@@ -144,6 +157,14 @@ class _NumpyOps:
     @staticmethod
     def cat(arrays, dim: int = 0) -> np.ndarray:
         return np.concatenate(arrays, axis=dim)
+
+    @staticmethod
+    def sum_in_order(x: np.ndarray, dim: int) -> np.ndarray:
+        """``(((0 + x_0) + x_1) + …)`` over ``dim``, in one reduction: NumPy adds a reduction of fewer than
+        8 terms in order (its pairwise summation starts at 8; ``tests/test_plant.py`` checks the bits)."""
+        if x.shape[dim] >= 8:
+            return _add_in_order(_NumpyOps.unbind(x, dim))
+        return np.add.reduce(x, axis=dim, initial=0.0)
 
     @staticmethod
     def stack(arrays, dim: int = 0) -> np.ndarray:
