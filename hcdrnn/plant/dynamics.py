@@ -167,7 +167,10 @@ def _blocks(rows: list[torch.Tensor], params: StewartParams | PlantBatch) -> lis
 
 
 def _posed(q, pt: PlantTensors) -> tuple[_Geometry, torch.Tensor]:
-    """The leg geometry of batch-last poses ``q`` (6, B) and ``J_x`` stacked (:func:`_jacobian_cols`)."""
+    """The leg geometry of batch-last poses ``q`` (6, B) and ``J_x`` stacked (:func:`_jacobian_cols`)
+    (NumPy arrays: :func:`hcdrnn.plant.numpy_path.posed`, the same bits)."""
+    if isinstance(q, np.ndarray):
+        return numpy_path.posed(q, pt)
     geo = _geometry(q, pt)
     return geo, _jacobian_cols(geo)
 

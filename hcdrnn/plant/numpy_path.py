@@ -34,9 +34,10 @@ _CROSS_U, _CROSS_V = (1, 2, 0, 2, 0, 1), (2, 0, 1, 1, 2, 0)
 _GATHERS: dict = {}
 
 
-def _cross(u: np.ndarray, v: np.ndarray, nu: int = 1, nv: int = 1) -> np.ndarray:
+def _cross(u: np.ndarray, v: np.ndarray, nu: int = 1, nv: int = 1, out: np.ndarray | None = None) -> np.ndarray:
     """``u_k × v_k`` of ``u`` (3·nu, ...) and ``v`` (3·nv, ...) holding ``nu`` and ``nv`` vector fields one
-    after another (a single field pairs with each of the other's): (3·n, ...), pair ``k`` in rows 3k … 3k + 2."""
+    after another (a single field pairs with each of the other's): (3·n, ...), pair ``k`` in rows 3k … 3k + 2
+    (written into ``out`` if given)."""
     key = (nu, nv)
     if key not in _GATHERS:
         n = max(nu, nv)
@@ -45,7 +46,7 @@ def _cross(u: np.ndarray, v: np.ndarray, nu: int = 1, nv: int = 1) -> np.ndarray
         _GATHERS[key] = pick(_CROSS_U, nu), pick(_CROSS_V, nv), 3 * n
     iu, iv, n = _GATHERS[key]
     products = u.take(iu, 0) * v.take(iv, 0)
-    return products[:n] - products[n:]
+    return np.subtract(products[:n], products[n:], out=out)
 
 
 def _sum3(p: np.ndarray) -> np.ndarray:
@@ -64,45 +65,55 @@ def _leg_sums(terms: np.ndarray) -> np.ndarray:
 
 
 def motion(geo: _Geometry, qd: np.ndarray, qdd: np.ndarray | None = None):
-    """Velocity, angular velocity, acceleration and angular acceleration of the platform, each (3, 1, B),
-    from batch-last rates (6, B) (:func:`~hcdrnn.plant.dynamics._platform_motion`); the acceleration is
-    None without ``qdd`` (zero; the angular one then is ``Ė η̇``)."""
+    """Velocity (3, 1, B), angular velocity and acceleration (6, 1, B, one after the other) and linear
+    acceleration (3, 1, B) of the platform from batch-last rates (6, B), as
+    :func:`~hcdrnn.plant.dynamics._platform_motion`; the linear acceleration is None without ``qdd``
+    (zero; the angular one then is ``Ė η̇``)."""
     cp, sp, cy, sy = geo.cos[1], geo.sin[1], geo.cos[2], geo.sin[2]
     dr, dp, dy = qd[3], qd[4], qd[5]
+    rates = np.empty((6, 1, qd.shape[1]), qd.dtype)
+    omega, alpha = rates[:3, 0], rates[3:, 0]
+    _euler_map(geo, qd[3:], omega)
     cy_dy, sy_dy = cy * dy, sy * dy
     # The stacked rows of E and Ė hold −sin y: x + (−a) b is x − a b to the bit.
-    edot = NUMPY.stack((
-        ((-sy_dy) * cp - cy * sp * dp) * dr - cy_dy * dp,
-        (cy_dy * cp - sy * sp * dp) * dr - sy_dy * dp,
-        -cp * dp * dr,
-    ))
-    omega = _euler_map(geo, qd[3:])
-    alpha = edot if qdd is None else _euler_map(geo, qdd[3:]) + edot
-    return qd[:3, None], omega[:, None], None if qdd is None else qdd[:3, None], alpha[:, None]
+    edot = (((-sy_dy) * cp - cy * sp * dp) * dr, (cy_dy * cp - sy * sp * dp) * dr, -cp * dp), (cy_dy * dp, sy_dy * dp, dr)
+    if qdd is None:
+        np.subtract(edot[0][0], edot[1][0], out=alpha[0])
+        np.subtract(edot[0][1], edot[1][1], out=alpha[1])
+        np.multiply(edot[0][2], edot[1][2], out=alpha[2])
+        return qd[:3, None], rates, None
+    _euler_map(geo, qdd[3:], alpha)
+    alpha[0] += edot[0][0] - edot[1][0]
+    alpha[1] += edot[0][1] - edot[1][1]
+    alpha[2] += edot[0][2] * edot[1][2]
+    return qd[:3, None], rates, qdd[:3, None]
 
 
-def _euler_map(geo: _Geometry, rates: np.ndarray) -> np.ndarray:
-    """``E(η) η̇`` (3, B) for Euler rates (3, B); ``E``'s first column is ``R``'s."""
+def _euler_map(geo: _Geometry, rates: np.ndarray, out: np.ndarray) -> None:
+    """``E(η) η̇`` for Euler rates (3, B), written into ``out`` (3, B); ``E``'s first column is ``R``'s."""
     (r00, r10, r20), (dr, dp, dy), cy, sy = geo.R[:, 0, 0], rates, geo.cos[2], geo.sin[2]
-    return NUMPY.stack((r00 * dr - sy * dp, r10 * dr + cy * dp, r20 * dr + dy))
+    np.subtract(r00 * dr, sy * dp, out=out[0])
+    np.add(r10 * dr, cy * dp, out=out[1])
+    np.add(r20 * dr, dy, out=out[2])
 
 
-def euler_accel(geo: _Geometry, r: np.ndarray) -> np.ndarray:
-    """``η̈`` (3, B) solving ``E(η) η̈ = r`` (:func:`~hcdrnn.plant.kinematics._euler_accel_rows`)."""
+def euler_accel(geo: _Geometry, r: np.ndarray, out: np.ndarray) -> None:
+    """``η̈`` solving ``E(η) η̈ = r`` (3, B) (:func:`~hcdrnn.plant.kinematics._euler_accel_rows`), written
+    into ``out`` (3, B)."""
     (r0, r1, r2), cp, sp, cy, sy = r, geo.cos[1], geo.sin[1], geo.cos[2], geo.sin[2]
-    roll = (cy * r0 + sy * r1) / cp
-    return NUMPY.stack((roll, cy * r1 - sy * r0, r2 + sp * roll))
+    np.divide(cy * r0 + sy * r1, cp, out=out[0])
+    np.subtract(cy * r1, sy * r0, out=out[1])  # −sy r0 + cy r1 to the bit
+    np.add(r2, sp * out[0], out=out[2])
 
 
-def wrench(geo: _Geometry, pt: PlantTensors, v, omega, acc, alpha, legs_too: np.ndarray | None = None):
+def wrench(geo: _Geometry, pt: PlantTensors, v, omega_alpha, acc, legs_too: np.ndarray | None = None):
     """The inertia-and-gravity wrench ``W`` (6, B) (:func:`~hcdrnn.plant.dynamics._wrench`), from
     :func:`motion`'s velocities and accelerations (``acc`` None: zero).
 
     ``legs_too`` (n, 6, B), if given, are more leg terms summed over the legs with the wrench's own:
     returns ``(W, their sums (n, B))``.
     """
-    g, points, R = pt.g_col, geo.points, geo.R
-    omega_alpha = np.concatenate((omega, alpha))  # (6, 1, B)
+    g, points, R, omega = pt.g_col, geo.points, geo.R, omega_alpha[:3]
     both = _cross(omega_alpha, points, 2)  # ω × points, α × points (6, 7, B)
     omega_x_points = both[:3]
     # With no linear acceleration, (0 + 0.0) + x is x + 0.0 to the bit.
@@ -138,17 +149,32 @@ def wrench(geo: _Geometry, pt: PlantTensors, v, omega, acc, alpha, legs_too: np.
     return w if legs_too is None else (w, legs[6:])
 
 
-# Entries of [v]× in row-major order, as rows of (0, v_0, v_1, v_2, −v_0, −v_1, −v_2).
-_SKEW_ROWS = np.array((0, 6, 2, 3, 0, 4, 5, 1, 0))
 _EYE = np.eye(3, dtype=bool)[:, :, None]
+# M_x (6 × 6, row-major) as rows of (+0, −0, s0, s1_0, s1_1, s1_2, −s1_0, −s1_1, −s1_2, B_00 … B_22):
+# [[s0 I, −[s1]×], [[s1]×, B]] ([s1]× as the stacked form's take of (0, s1, −s1), negated).
+_MASS_ROWS = np.array((2, 0, 0, 1, 5, 7,  0, 2, 0, 8, 1, 3,  0, 0, 2, 4, 6, 1,
+                       0, 8, 4, 9, 10, 11,  5, 0, 6, 12, 13, 14,  7, 3, 0, 15, 16, 17))
+_COEFFICIENTS: dict = {}
+
+
+def _beta_coefficients(pt: PlantTensors, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """``(e1, e2, 1)`` and ``(m1, m2, it)`` as (3, 1, 1) arrays of ``dtype`` (cached)."""
+    key = (pt.e1, pt.e2, pt.m1, pt.m2, pt.it, dtype)
+    if key not in _COEFFICIENTS:
+        _COEFFICIENTS[key] = (np.array((pt.e1, pt.e2, 1.0), dtype).reshape(3, 1, 1),
+                              np.array((pt.m1, pt.m2, pt.it), dtype).reshape(3, 1, 1))
+    return _COEFFICIENTS[key]
 
 
 def mass_terms(geo: _Geometry, pt: PlantTensors) -> tuple[np.ndarray, np.ndarray]:
     """``β`` (6, B) and the leg terms (13, 6, B) whose sums over the legs :func:`task_mass_matrix` takes
     (:func:`~hcdrnn.plant.dynamics._task_mass_matrix`)."""
-    inv_l = geo.inv_length
-    k1, k2 = pt.e1 * inv_l, pt.e2 * inv_l
-    beta = pt.m1 * k1**2 + pt.m2 * (k2**2 - 2.0 * k2) + pt.it * inv_l**2  # (6, B)
+    lever, mass = _beta_coefficients(pt, geo.inv_length.dtype)
+    k = lever * geo.inv_length  # k1, k2, 1/l (3, 6, B)
+    kk = k**2
+    kk[1] -= 2.0 * k[1]  # k2² − 2 k2
+    weighted = mass * kk
+    beta = weighted[0] + weighted[1] + weighted[2]  # m1 k1² + m2 (k2² − 2 k2) + it / l²
     rb = geo.points[:, :6]
     alpha = pt.m2 + beta
     arb = alpha * rb  # (3, 6, B)
@@ -163,7 +189,6 @@ def task_mass_matrix(geo: _Geometry, pt: PlantTensors, jcols: np.ndarray, beta: 
     s1 = legs[1:4] + pt.m * r  # (3, B)
     rr = legs[4:].reshape(3, 3, -1) + pt.m * r[:, None] * r[None]  # (3, 3, B)
     trace = rr[0, 0] + rr[1, 1] + rr[2, 2]
-    skew = np.concatenate((np.zeros_like(s0), s1, -s1)).take(_SKEW_ROWS, 0).reshape(3, 3, -1)  # [s1]×
     # R I (3, 3, B) [i, k]: the partial products R_ij I_jk laid out [j, i, k], added from 0 (torch's
     # batched product of the (B, 3, 3) form, at these sizes).
     partial = np.multiply(R.swapaxes(0, 1), pt.inertia_cols.reshape(3, 1, 3, -1), order="C")
@@ -172,8 +197,41 @@ def task_mass_matrix(geo: _Geometry, pt: PlantTensors, jcols: np.ndarray, beta: 
     r_i += partial[2]
     rir = NUMPY.sum_in_order(r_i[:, None] * R[None, :, :, 0], 2)  # R I Rᵀ
     br = np.where(_EYE, trace, 0.0) - rr + rir
-    mx = np.concatenate((np.concatenate((np.where(_EYE, s0, 0.0), -skew), 1), np.concatenate((skew, br), 1)))
-    return (mx - NUMPY.sum_in_order((jcols * beta)[:, None] * jcols[None], 2)).transpose(2, 0, 1)
+    zeros = np.zeros((2, s0.shape[1]), s0.dtype)
+    zeros[1] = -0.0
+    mx = np.concatenate((zeros, s0, s1, -s1, br.reshape(9, -1))).take(_MASS_ROWS, 0).reshape(6, 6, -1)
+    # Σ_legs (β J_x)ᵢ (J_x)ⱼ, its partial products laid out [leg, i, j]
+    partial = np.multiply((jcols * beta).swapaxes(0, 1)[:, :, None], jcols.swapaxes(0, 1)[:, None], order="C")
+    return (mx - NUMPY.sum_in_order(partial, 0)).transpose(2, 0, 1)
+
+
+# R (row-major) from cos, sin of (roll, pitch, yaw) and cos y sin p, sin y sin p, as rows
+# (c_r, c_p, c_y, s_r, s_p, s_y, c_y s_p, s_y s_p): the products of the stacked form's entries,
+# then its sums, differences and −sin p (the stacked form's _rotation_entries, to the bit).
+_ROTATION_FACTORS = np.array((2, 5, 1, 1, 6, 7, 6, 7, 5, 2, 5, 2)), np.array((1, 1, 3, 0, 0, 3, 3, 0, 3, 0, 0, 3))
+_ROTATION_ROWS = np.array((0, 6, 4, 1, 5, 7, 8, 2, 3))
+
+
+def posed(q: np.ndarray, pt: PlantTensors) -> tuple[_Geometry, np.ndarray]:
+    """The leg geometry of batch-last poses ``q`` (6, B) and ``J_x`` stacked (6, 6, B)
+    (:func:`~hcdrnn.plant.dynamics._posed`)."""
+    cos, sin = NUMPY.cos(q[3:6]), NUMPY.sin(q[3:6])
+    trig = np.concatenate((cos, sin))
+    factors = np.concatenate((trig, trig[2::3] * trig[4]))  # … c_y s_p, s_y s_p
+    products = factors.take(_ROTATION_FACTORS[0], 0) * factors.take(_ROTATION_FACTORS[1], 0)
+    # c_y c_p, s_y c_p, c_p s_r, c_p c_r; c_y s_p c_r + s_y s_r, s_y s_p s_r + c_y c_r; c_y s_p s_r − s_y c_r,
+    # s_y s_p c_r − c_y s_r; −s_p
+    entries = np.concatenate((products[:4], products[4:6] + products[8:10], products[6:8] - products[10:],
+                              -trig[4:5]))
+    R = entries.take(_ROTATION_ROWS, 0).reshape(3, 3, 1, -1)
+    points = _matvec(R, pt.joints)  # (3, 7, B)
+    leg = q[0:3, None] + points[:, :6] - pt.a_cols
+    length = NUMPY.sqrt(_sum3(leg * leg))
+    inv = 1.0 / length
+    jcols = np.empty((6, *leg.shape[1:]), leg.dtype)
+    s = np.multiply(leg, inv, out=jcols[:3])
+    _cross(points[:, :6], s, out=jcols[3:])
+    return _Geometry(R, points, s, length, inv, cos, sin), jcols
 
 
 def forward_rows(posed: tuple, qd: np.ndarray, load: np.ndarray, pt: PlantTensors) -> np.ndarray:
@@ -183,7 +241,10 @@ def forward_rows(posed: tuple, qd: np.ndarray, load: np.ndarray, pt: PlantTensor
     w0, legs = wrench(geo, pt, *motion(geo, qd), legs_too=terms)
     rhs = NUMPY.sum_in_order(jcols * load[None], 1) - w0
     acc = NUMPY.solve(task_mass_matrix(geo, pt, jcols, beta, legs), rhs.T)
-    return np.concatenate((acc[:, :3].T, euler_accel(geo, acc[:, 3:].T)))
+    out = np.empty_like(rhs)
+    out[:3] = acc[:, :3].T
+    euler_accel(geo, acc[:, 3:].T, out[3:])
+    return out
 
 
 def inverse_rows(posed: tuple, qd: np.ndarray, qdd: np.ndarray, pt: PlantTensors) -> np.ndarray:
