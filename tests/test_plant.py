@@ -519,13 +519,13 @@ def test_one_sum_over_stacked_leg_terms_adds_each_part_as_its_own_sum(batch, dty
 def test_blocked_inverse_dynamics_equals_one_block_to_the_bit(plant, monkeypatch, shape):
     """Inverse dynamics in blocks of poses (the last one taking the remainder) gives the bits and the
     memory layout of one call on the whole batch, and its checks name a bad pose by its place in it."""
-    import hcdrnn.plant.dynamics as dynamics
+    import hcdrnn.plant.kinematics as kinematics
     from hcdrnn.plant.kinematics import _rows
 
     q, qd, qdd = (x.reshape(*shape, 6) for x in random_states(math.prod(shape), seed=len(shape)))
     whole = inverse_dynamics(q, qd, qdd, plant)
-    monkeypatch.setattr(dynamics, "BLOCK_ROWS", 16)
-    assert len(dynamics._blocks([_rows(q)], plant)) == math.prod(shape) // 16
+    monkeypatch.setattr(kinematics, "BLOCK_ROWS", 16)
+    assert len(kinematics._blocks([_rows(q)], plant)) == math.prod(shape) // 16
     blocked = inverse_dynamics(q, qd, qdd, plant)
     assert torch.equal(blocked, whole) and blocked.stride() == whole.stride()  # laid out as one solve's result
     far = q.clone()
@@ -533,6 +533,19 @@ def test_blocked_inverse_dynamics_equals_one_block_to_the_bit(plant, monkeypatch
     where = str(tuple(int(i) - 1 for i in shape))
     with pytest.raises(WorkspaceError, match=rf"at sample {re.escape(where)} has length"):
         inverse_dynamics(far, qd, qdd, plant)
+
+
+@pytest.mark.parametrize("shape", [(40,), (4, 12), (71,)])
+def test_blocked_inverse_kinematics_equals_one_block_to_the_bit(plant, monkeypatch, shape):
+    """Inverse kinematics in blocks of poses gives the lengths and unit vectors, bits and memory
+    layout, of one call on the whole batch."""
+    import hcdrnn.plant.kinematics as kinematics
+
+    q = random_states(math.prod(shape), seed=len(shape))[0].reshape(*shape, 6)
+    whole = inverse_kinematics(q, plant)
+    monkeypatch.setattr(kinematics, "BLOCK_ROWS", 16)
+    blocked = inverse_kinematics(q, plant)
+    assert all(torch.equal(a, b) and a.stride() == b.stride() for a, b in zip(blocked, whole))
 
 
 @pytest.mark.parametrize("numpy_path", [True, False])

@@ -28,7 +28,7 @@ from hcdrnn import __version__
 from hcdrnn.data.dataset import Dataset, TrajectoryRecord
 from hcdrnn.errors import ConfigError, WorkspaceError
 from hcdrnn.plant.dynamics import feedback_dynamics, inverse_dynamics
-from hcdrnn.plant.kinematics import check_workspace, inverse_kinematics
+from hcdrnn.plant.kinematics import check_finite, check_workspace, inverse_kinematics
 from hcdrnn.plant.params import StewartParams, default_params
 from hcdrnn.plant.simulate import check_dt, check_state, first_failed_step, rk4_step
 from hcdrnn.plant.trajectories import (
@@ -147,12 +147,14 @@ def excitation_noise(shape: tuple[int, int], n_steps: int, cfg: GeneratorConfig,
     white = torch.randn(batch, n_steps, shape[1], generator=generator, dtype=torch.float64)
     # Stationary std of x_k = α x_{k-1} + √(1−α²) w_k equals that of w; scale to the drawn amplitude.
     gain = torch.sqrt(1 - alpha**2)
-    out = torch.empty_like(white)
-    state = torch.randn(batch, shape[1], generator=generator, dtype=torch.float64) * amp[:, None]
-    for k in range(n_steps):  # a recursion over time, batched over paths and legs
-        state = alpha * state + gain * white[:, k] * amp[:, None]
+    drive = (gain[:, None] * white * amp[:, None, None]).numpy()  # √(1−α²) w_k, scaled (B, N, 6)
+    out = np.empty_like(drive)
+    state = (torch.randn(batch, shape[1], generator=generator, dtype=torch.float64) * amp[:, None]).numpy()
+    a = alpha.numpy()
+    for k in range(n_steps):  # a recursion over time, batched over paths and legs (NumPy: fewer microseconds)
+        state = a * state + drive[:, k]
         out[:, k] = state
-    return out
+    return torch.from_numpy(out)
 
 
 def track(
@@ -161,16 +163,21 @@ def track(
     cfg: GeneratorConfig,
     noise: torch.Tensor | None = None,
     progress: tqdm | None = None,
+    *,
+    check_reference: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Drive the plant along ``ref`` (B, N, 6) with feed-forward + feedback + ``noise``.
 
     Returns (B, N, 6) tensors: pose, pose_dot, pose_ddot (at each sample, under the force applied
-    from it), forces (applied, clipped), forces_feedforward and forces_excitation.
+    from it), forces (applied, clipped), forces_feedforward and forces_excitation. The feed-forward
+    inverse dynamics checks ``ref`` (finite, legs within their limits, a well-conditioned Jacobian;
+    :class:`~hcdrnn.errors.WorkspaceError`) unless ``check_reference`` is False: for a caller that
+    has checked it.
     """
     lo, hi = _force_bounds(params)
     wn = 2 * math.pi * cfg.feedback_bandwidth
     kp, kd = wn**2, 2 * wn
-    ff = inverse_dynamics(ref.pose, ref.pose_dot, ref.pose_ddot, params)  # (B, N, 6)
+    ff = inverse_dynamics(ref.pose, ref.pose_dot, ref.pose_ddot, params, check=check_reference)  # (B, N, 6)
     if noise is None:
         noise = torch.zeros_like(ff)
     q, qd = ref.pose[:, 0], ref.pose_dot[:, 0]  # start on the path, at its velocity
@@ -265,6 +272,8 @@ def generate_dataset(
     for p in paper:
         try:
             check_workspace(p.pose, params)
+            check_finite(p.pose_dot, "pose rate")
+            check_finite(p.pose_ddot, "pose acceleration")
         except WorkspaceError as exc:
             raise WorkspaceError(f"the paper's path {p.name!r} leaves this plant's workspace: {exc}") from exc
     try:  # every random path starts at rest at the home pose
@@ -283,7 +292,8 @@ def generate_dataset(
         noise = torch.cat((noise, torch.zeros(len(paper), n_steps, 6, dtype=noise.dtype)))
     with tqdm(total=refs.pose.shape[0] * n_steps, unit="sample", desc="simulating", disable=not progress,
               leave=False, mininterval=0.5) as bar:
-        run = track(refs, params, cfg, noise, bar)
+        # Checked: the paper's paths above, the random ones by feasible_paths' inverse dynamics.
+        run = track(refs, params, cfg, noise, bar, check_reference=False)
     records = [_record(refs, run, i, n_excitation, f"excitation_{i:03d}", "train" if i in train else "test", "excitation")
                for i in range(n)]
     records += [_record(refs, run, n + j, length, f"paper_{p.name}", "test", p.name)

@@ -30,6 +30,7 @@ from hcdrnn.errors import ConfigError
 from hcdrnn.shapes import broadcast_shapes
 from hcdrnn.plant.kinematics import (
     _angular_rows,
+    _blocks,
     _cross,
     _dot,
     _euler_accel_rows,
@@ -146,24 +147,6 @@ def inverse_dynamics(
     # Joined in the layout of one solve's result, (B, 6) column-major: a caller's copies (empty_like)
     # and NumPy views of it are laid out as without blocks.
     return (forces[0] if len(forces) == 1 else torch.cat([f.T for f in forces], 1).T).reshape(*shape, 6)
-
-
-# Inverse dynamics of more poses than this runs in blocks of this many (the last one takes the
-# remainder), whose temporaries stay in the CPU's cache. Each pose is computed on its own, and the
-# size is a multiple of torch's vector loops (16 doubles), so the poses that fall to the loops'
-# scalar tails are those of the whole batch: the same bits (blocks of 8 or 24 poses would differ).
-BLOCK_ROWS = 2048
-
-
-def _blocks(rows: list[torch.Tensor], params: StewartParams | PlantBatch) -> list[list[torch.Tensor]]:
-    """Batch-last rows (d, B) split into contiguous column blocks of ``BLOCK_ROWS``, the last one longer
-    (one block, the rows themselves: for a :class:`PlantBatch`, whose parameters are per row, and
-    under ``torch.compile``)."""
-    batch = rows[0].shape[1]
-    if batch <= BLOCK_ROWS or isinstance(params, PlantBatch) or torch.compiler.is_compiling():
-        return [rows]
-    bounds = [*range(0, batch - BLOCK_ROWS + 1, BLOCK_ROWS), batch]  # the last block takes the remainder
-    return [[r[:, i:j].contiguous() for r in rows] for i, j in zip(bounds, bounds[1:])]
 
 
 def _posed(q, pt: PlantTensors) -> tuple[_Geometry, torch.Tensor]:

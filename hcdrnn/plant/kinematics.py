@@ -14,7 +14,7 @@ import torch
 
 from hcdrnn.errors import WorkspaceError
 from hcdrnn.plant.ops import ops_of
-from hcdrnn.plant.params import PlantTensors, StewartParams
+from hcdrnn.plant.params import PlantBatch, PlantTensors, StewartParams
 
 # Pitch is kept this far (rad) from ±90°, where the ZYX Euler-rate map is singular.
 PITCH_LIMIT = 1.4
@@ -97,6 +97,24 @@ def _matvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 def _matvec_t(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``mᵀ v`` with ``m`` (3, 3, ...) indexed [i, j] and ``v`` (3, ...); (3, ...)."""
     return _sum3(m * v[:, None])
+
+
+# Kinematics and inverse dynamics of more poses than this run in blocks of this many (the last one
+# takes the remainder), whose temporaries stay in the CPU's cache. Each pose is computed on its own,
+# and the size is a multiple of torch's vector loops (16 doubles), so the poses that fall to the
+# loops' scalar tails are those of the whole batch: the same bits (blocks of 8 or 24 poses would differ).
+BLOCK_ROWS = 2048
+
+
+def _blocks(rows: list[torch.Tensor], params: StewartParams | PlantBatch) -> list[list[torch.Tensor]]:
+    """Batch-last rows (d, B) split into contiguous column blocks of ``BLOCK_ROWS``, the last one longer
+    (one block, the rows themselves: for a :class:`PlantBatch`, whose parameters are per row, and
+    under ``torch.compile``)."""
+    batch = rows[0].shape[1]
+    if batch <= BLOCK_ROWS or isinstance(params, PlantBatch) or torch.compiler.is_compiling():
+        return [rows]
+    bounds = [*range(0, batch - BLOCK_ROWS + 1, BLOCK_ROWS), batch]  # the last block takes the remainder
+    return [[r[:, i:j].contiguous() for r in rows] for i, j in zip(bounds, bounds[1:])]
 
 
 def _rows(x: torch.Tensor) -> torch.Tensor:
@@ -223,9 +241,17 @@ def leg_geometry(q: torch.Tensor, pt: PlantTensors) -> LegGeometry:
 
 
 def inverse_kinematics(q: torch.Tensor, params: StewartParams) -> tuple[torch.Tensor, torch.Tensor]:
-    """Leg lengths (..., 6) and unit leg vectors (..., 6, 3) of poses ``q`` (..., 6)."""
-    geo = leg_geometry(q, params.tensors(q.dtype, q.device))
-    return geo.length, geo.unit
+    """Leg lengths (..., 6) and unit leg vectors (..., 6, 3) of poses ``q`` (..., 6), in blocks of
+    ``BLOCK_ROWS`` poses (the bits and the memory layout of one block)."""
+    pt = params.tensors(q.dtype, q.device)
+    blocks = _blocks([_rows(q)], params)
+    if len(blocks) == 1:
+        geo = leg_geometry(q, pt)
+        return geo.length, geo.unit
+    geos = [_geometry(rows, pt) for (rows,) in blocks]
+    shape = q.shape[:-1]
+    unit = torch.cat([geo.s for geo in geos], 2).permute(2, 1, 0).reshape(*shape, 6, 3)
+    return _unrows(torch.cat([geo.length for geo in geos], 1), shape), unit
 
 
 def twist_jacobian(geo: LegGeometry) -> torch.Tensor:

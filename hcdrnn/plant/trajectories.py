@@ -172,9 +172,10 @@ def random_excitation(
     half = torch.tensor(config.half_width, dtype=torch.float64)[:, None]
     amp = weight * half / weight.sum(-1, keepdim=True)  # (n, 6, K): Σ amp = half-width
     arg = omega[:, None] * t[None, :, None, None] + phase[:, None]  # (n, N, 6, K)
-    base = (amp[:, None] * torch.sin(arg)).sum(-1)
+    sin = torch.sin(arg)
+    base = (amp[:, None] * sin).sum(-1)
     rate = (amp[:, None] * omega[:, None] * torch.cos(arg)).sum(-1)
-    acc = -(amp[:, None] * omega[:, None] ** 2 * torch.sin(arg)).sum(-1)
+    acc = -(amp[:, None] * omega[:, None] ** 2 * sin).sum(-1)
     # Fade in from home at rest; the quintic envelope has zero value, rate and acceleration at t = 0.
     env, env_d, env_dd = (x[:, None] for x in _smooth_step(t, 0.0, config.ramp_time))
     offset = env * base  # (n, N, 6)
