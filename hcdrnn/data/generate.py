@@ -27,10 +27,10 @@ from tqdm.auto import tqdm
 from hcdrnn import __version__
 from hcdrnn.data.dataset import Dataset, TrajectoryRecord
 from hcdrnn.errors import ConfigError, WorkspaceError
-from hcdrnn.plant.dynamics import feedback_dynamics, inverse_dynamics
+from hcdrnn.plant.dynamics import _backend_inputs, _forward_rows, _inverse_rows, _posed, inverse_dynamics
 from hcdrnn.plant.kinematics import check_finite, check_workspace, inverse_kinematics
 from hcdrnn.plant.params import StewartParams, default_params
-from hcdrnn.plant.simulate import check_dt, check_state, first_failed_step, rk4_step
+from hcdrnn.plant.simulate import check_dt, check_state, first_failed_step, rk4_rows
 from hcdrnn.plant.trajectories import (
     HOME_POSE,
     PAPER_TRAJECTORIES,
@@ -173,6 +173,10 @@ def track(
     inverse dynamics checks ``ref`` (finite, legs within their limits, a well-conditioned Jacobian;
     :class:`~hcdrnn.errors.WorkspaceError`) unless ``check_reference`` is False: for a caller that
     has checked it.
+
+    Each sample is :func:`~hcdrnn.plant.feedback_dynamics` and :func:`~hcdrnn.plant.rk4_step` (the
+    same bits), composed on batch-last rows (6, B) of (N, 6, B) arrays: NumPy views where the
+    dynamics would take them, so the loop converts nothing per sample.
     """
     lo, hi = _force_bounds(params)
     wn = 2 * math.pi * cfg.feedback_bandwidth
@@ -180,28 +184,40 @@ def track(
     ff = inverse_dynamics(ref.pose, ref.pose_dot, ref.pose_ddot, params, check=check_reference)  # (B, N, 6)
     if noise is None:
         noise = torch.zeros_like(ff)
-    q, qd = ref.pose[:, 0], ref.pose_dot[:, 0]  # start on the path, at its velocity
-    out = {k: torch.empty_like(ff) for k in ("pose", "pose_dot", "pose_ddot", "forces")}
+    samples = lambda x: x.permute(1, 2, 0).contiguous()  # noqa: E731  (B, N, 6) -> (N, 6, B)
+    *refs, push, pt = _backend_inputs(params, *(samples(x) for x in (ref.pose, ref.pose_dot, ref.pose_ddot, noise)))
+    empty = np.empty_like if isinstance(refs[0], np.ndarray) else torch.empty_like
+    rows = {k: empty(refs[0]) for k in ("pose", "pose_dot", "pose_ddot", "forces")}
+    out = {k: torch.as_tensor(v).permute(2, 0, 1) for k, v in rows.items()}  # (B, N, 6) views
+    q, qd = refs[0][0], refs[1][0]  # start on the path, at its velocity
     checked = 0  # samples [0, checked) passed the workspace check
     try:
         for k in range(ff.shape[1]):
-            desired = ref.pose_ddot[:, k] + kp * (ref.pose[:, k] - q) + kd * (ref.pose_dot[:, k] - qd)
-            force, accel = feedback_dynamics(q, qd, desired, params, lambda f: (f + noise[:, k]).clamp(lo, hi))
-            out["pose"][:, k], out["pose_dot"][:, k], out["forces"][:, k], out["pose_ddot"][:, k] = q, qd, force, accel
+            desired = refs[2][k] + kp * (refs[0][k] - q) + kd * (refs[1][k] - qd)
+            posed = _posed(q, pt)
+            force = _clamp(_inverse_rows(posed, qd, desired, pt).T + push[k], lo, hi)
+            accel = _forward_rows(posed, qd, force, pt)
+            rows["pose"][k], rows["pose_dot"][k], rows["forces"][k], rows["pose_ddot"][k] = q, qd, force, accel
             if (k + 1) % CHECK_EVERY == 0:
                 checked = _check_samples(out, params, checked, k + 1)
             if k + 1 < ff.shape[1]:
-                q, qd = rk4_step(q, qd, force, cfg.dt, params, substeps=cfg.substeps, accel=accel)
+                q, qd = rk4_rows(q, qd, force, cfg.dt, pt, substeps=cfg.substeps, accel=accel)
             if progress is not None:
-                progress.update(q.shape[0])
+                progress.update(q.shape[-1])
         _check_samples(out, params, checked, ff.shape[1])
     except RuntimeError:  # a solve on a state far outside the workspace: name the first bad sample
         _check_samples(out, params, checked, k)
-        check_state(q, qd, params, k)  # the state of sample k, recorded or not
+        check_state(torch.as_tensor(q).T, torch.as_tensor(qd).T, params, k)  # the state of sample k, recorded or not
         raise
+    out = {k: torch.empty_like(ff).copy_(v) for k, v in out.items()}  # laid out as ff (its records' sums round so)
     out["forces_feedforward"] = ff
     out["forces_excitation"] = noise
     return out
+
+
+def _clamp(x, lo: float, hi: float):
+    """``x`` clamped to ``[lo, hi]`` by torch (on a NumPy array's memory: the same bits)."""
+    return x.clamp(lo, hi) if isinstance(x, torch.Tensor) else torch.from_numpy(x).clamp(lo, hi).numpy()
 
 
 # The tracking loop checks the workspace once per this many samples, vectorised over the block (a

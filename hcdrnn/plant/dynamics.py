@@ -170,11 +170,11 @@ def _inverse_rows(posed: tuple, qd, qdd, pt: PlantTensors):
 
 
 def _backend_inputs(params: StewartParams | PlantBatch, *rows: torch.Tensor) -> tuple:
-    """``rows`` (batch-last (d, B) tensors) and the plant's parameters, as NumPy views where
+    """``rows`` (batch-last (..., d, B) tensors) and the plant's parameters, as NumPy views where
     :func:`~hcdrnn.plant.ops.numpy_ready` (the same bits, fewer microseconds), else as they are."""
     dtype = rows[0].dtype
     pt = params.tensors(dtype, rows[0].device)
-    _check_rows(pt, rows[0].shape[1])
+    _check_rows(pt, rows[0].shape[-1])
     if numpy_ready(*rows):
         return (*(r.detach().numpy() for r in rows), params.arrays(dtype))
     return (*rows, pt)

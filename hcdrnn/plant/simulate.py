@@ -9,7 +9,7 @@ import torch
 from hcdrnn.errors import ConfigError, SimulationError
 from hcdrnn.plant.dynamics import _backend_inputs, _batched, _forward_rows, _posed
 from hcdrnn.plant.kinematics import _rows, check_legs, inverse_kinematics
-from hcdrnn.plant.params import PlantBatch, StewartParams
+from hcdrnn.plant.params import PlantBatch, PlantTensors, StewartParams
 from hcdrnn.shapes import broadcast_shapes
 
 
@@ -32,28 +32,37 @@ def rk4_step(
     ``stages``, if given, gets the ``(q, q̇)`` of each of the ``4·substeps`` stages appended in order
     (the points where the dynamics is evaluated, for sensitivities along the step).
 
-    The step runs on batch-last rows (6, B), on NumPy views where the dynamics would (the same bits:
-    the stages combine elementwise).
+    The step runs on batch-last rows (6, B) (:func:`rk4_rows`), on NumPy views where the dynamics
+    would (the same bits: the stages combine elementwise).
     """
     total = forces if disturbance is None else forces + disturbance
     shape = broadcast_shapes(q.shape, qd.shape, total.shape)[:-1]
     given = (q, qd, total) if accel is None else (q, qd, total, accel)
     q, qd, load, *first, pt = _backend_inputs(params, *(_rows(x.expand(*shape, 6)) for x in given))
+    record = None if stages is None else (lambda q_, qd_: stages.append((_batched(q_, shape), _batched(qd_, shape))))
+    q, qd = rk4_rows(q, qd, load, dt, pt, substeps=substeps, accel=first[0] if first else None, record=record)
+    return _batched(q, shape), _batched(qd, shape)
+
+
+def rk4_rows(q, qd, load, dt: float, pt: PlantTensors, *, substeps: int = 1, accel=None, record=None):
+    """:func:`rk4_step` on batch-last rows (6, B): tensors, or NumPy arrays with the plant's
+    :meth:`~hcdrnn.plant.params.StewartParams.arrays` as ``pt``; ``accel`` the rows of the first
+    stage's acceleration, if known; ``record(q, q̇)`` called at each stage. Returns ``(q, q̇)`` rows."""
     h = dt / substeps
 
     def f(q_, qd_, known=None):
-        if stages is not None:
-            stages.append((_batched(q_, shape), _batched(qd_, shape)))
+        if record is not None:
+            record(q_, qd_)
         return qd_, _forward_rows(_posed(q_, pt), qd_, load, pt) if known is None else known
 
     for i in range(substeps):
-        k1q, k1v = f(q, qd, first[0] if i == 0 and first else None)
+        k1q, k1v = f(q, qd, accel if i == 0 else None)
         k2q, k2v = f(q + 0.5 * h * k1q, qd + 0.5 * h * k1v)
         k3q, k3v = f(q + 0.5 * h * k2q, qd + 0.5 * h * k2v)
         k4q, k4v = f(q + h * k3q, qd + h * k3v)
         q = q + (h / 6.0) * (k1q + 2 * k2q + 2 * k3q + k4q)
         qd = qd + (h / 6.0) * (k1v + 2 * k2v + 2 * k3v + k4v)
-    return _batched(q, shape), _batched(qd, shape)
+    return q, qd
 
 
 @dataclass
