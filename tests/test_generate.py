@@ -155,3 +155,46 @@ def test_tracking_that_leaves_the_workspace_names_the_same_sample_as_a_check_per
         messages.append(str(exc.value))
     assert messages[0] == messages[1]
     assert int(messages[0].split("at step ")[1].split(":")[0]) > 120
+
+
+def _feasible_all_at_once(plant, cfg, generator, duration):
+    """The paths feasible_paths keeps, with each batch's inverse dynamics in one call (a reference)."""
+    from hcdrnn.data.generate import _force_bounds
+    from hcdrnn.plant import inverse_dynamics, inverse_kinematics
+    from hcdrnn.plant.trajectories import random_excitation
+
+    lo, hi = _force_bounds(plant)
+    kept, rejected = [], 0
+    while sum(len(k) for k in kept) < cfg.trajectories:
+        cand = random_excitation(2 * cfg.trajectories, duration, cfg.dt, config=cfg.excitation, generator=generator)
+        length = inverse_kinematics(cand.pose, plant)[0]
+        ok = ((length >= plant.leg_length_min) & (length <= plant.leg_length_max)).all(-1).all(-1)
+        ff = inverse_dynamics(cand.pose[ok], cand.pose_dot[ok], cand.pose_ddot[ok], plant)
+        inside = ((ff >= lo + cfg.force_margin) & (ff <= hi - cfg.force_margin)).all(-1).all(-1)
+        kept.append(cand.pose[ok.nonzero().squeeze(-1)[inside]])
+        rejected += int((~inside).sum())
+    return torch.cat(kept)[: cfg.trajectories], rejected
+
+
+def test_feasible_paths_keeps_the_paths_one_pass_over_each_batch_keeps():
+    """Inverse dynamics on as many paths as are still needed keeps the first feasible paths in draw
+    order, as one call per batch does, with some paths rejected for their forces."""
+    from hcdrnn.data.generate import feasible_paths
+
+    torch.set_num_threads(1)
+    plant, cfg = default_params(), GeneratorConfig(trajectories=6, duration=2.0, force_margin=3.5)
+    with torch.inference_mode():
+        got = feasible_paths(plant, cfg, torch.Generator().manual_seed(5), cfg.duration)
+        want, rejected = _feasible_all_at_once(plant, cfg, torch.Generator().manual_seed(5), cfg.duration)
+    assert rejected > 0 and torch.equal(got.pose, want)
+
+
+def test_infeasible_paths_are_counted_in_the_error():
+    """When no batch has enough feasible paths, the error counts every path drawn: the ones that left
+    the workspace and the ones whose forces left the bounds."""
+    from hcdrnn.data.generate import feasible_paths
+    from hcdrnn.errors import ConfigError
+
+    cfg = GeneratorConfig(trajectories=2, duration=0.2, force_margin=7.9)  # forces within [7.9, 8.1] N: none
+    with torch.inference_mode(), pytest.raises(ConfigError, match=r"of 200 drawn, 0 left the workspace .* and 200 needed"):
+        feasible_paths(default_params(), cfg, torch.Generator().manual_seed(0), cfg.duration)

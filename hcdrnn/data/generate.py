@@ -106,7 +106,9 @@ def _force_bounds(params: StewartParams) -> tuple[float, float]:
 
 def feasible_paths(params: StewartParams, cfg: GeneratorConfig, generator: torch.Generator, duration: float) -> Trajectory:
     """Draw random paths until ``cfg.trajectories`` of them are feasible: legs within their limits
-    and feed-forward forces at least ``force_margin`` inside the force bounds. Drawn in batches."""
+    and feed-forward forces at least ``force_margin`` inside the force bounds. Drawn in batches; the
+    paths within the leg limits get their inverse dynamics in order, as many at a time as are still
+    needed (the first feasible ones of a batch, as all at once, in less time)."""
     lo, hi = _force_bounds(params)
     kept: list[Trajectory] = []
     count, attempts, drawn, outside = 0, 0, 0, 0
@@ -127,11 +129,13 @@ def feasible_paths(params: StewartParams, cfg: GeneratorConfig, generator: torch
         if params.leg_length_max is not None:
             ok &= (length <= params.leg_length_max).all(-1).all(-1)
         drawn, outside = drawn + len(ok), outside + int((~ok).sum())
-        ff = inverse_dynamics(cand.pose[ok], cand.pose_dot[ok], cand.pose_ddot[ok], params)
-        inside = ((ff >= lo + cfg.force_margin) & (ff <= hi - cfg.force_margin)).all(-1).all(-1)
-        idx = ok.nonzero().squeeze(-1)[inside]
-        kept.append(Trajectory(cand.t, cand.pose[idx], cand.pose_dot[idx], cand.pose_ddot[idx], cand.name))
-        count += len(idx)
+        within = ok.nonzero().squeeze(-1)
+        while len(within) and count < cfg.trajectories:
+            chunk, within = within[: cfg.trajectories - count], within[cfg.trajectories - count:]
+            ff = inverse_dynamics(cand.pose[chunk], cand.pose_dot[chunk], cand.pose_ddot[chunk], params)
+            idx = chunk[((ff >= lo + cfg.force_margin) & (ff <= hi - cfg.force_margin)).all(-1).all(-1)]
+            kept.append(Trajectory(cand.t, cand.pose[idx], cand.pose_dot[idx], cand.pose_ddot[idx], cand.name))
+            count += len(idx)
     cat = lambda name: torch.cat([getattr(k, name) for k in kept])[: cfg.trajectories]  # noqa: E731
     return Trajectory(kept[0].t, cat("pose"), cat("pose_dot"), cat("pose_ddot"), "excitation")
 
