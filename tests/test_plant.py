@@ -416,6 +416,22 @@ def test_contract_rounds_as_the_batched_matmul(batch):
     assert same(_contract(a, x[None], 1).T, (am @ x.T[..., None])[..., 0])
 
 
+@pytest.mark.parametrize("batch", [1, 7, 43, 512])
+@pytest.mark.parametrize("terms", [3, 6, 9])
+def test_numpy_sum_in_order_adds_as_torch_does(batch, terms):
+    """NumPy's in-order sum (one reduction below 8 terms) gives torch's term-by-term bits, signs of
+    zero included, over the leading dimension and the one before the batch."""
+    from hcdrnn.plant.ops import NUMPY, TORCH
+
+    g = torch.Generator().manual_seed(batch + terms)
+    x = torch.randn(terms, 6, terms, batch, generator=g, dtype=DT) * 10 ** torch.randn(terms, 6, terms, batch, generator=g, dtype=DT)
+    x[torch.rand(x.shape, generator=g) < 0.2] = 0.0
+    x[torch.rand(x.shape, generator=g) < 0.2] = -0.0
+    for dim in (0, 2):
+        want = TORCH.sum_in_order(x, dim).contiguous().view(torch.int64)
+        assert torch.equal(torch.from_numpy(NUMPY.sum_in_order(x.numpy(), dim)).contiguous().view(torch.int64), want)
+
+
 def _angular_motion_reference(euler: torch.Tensor, euler_dot: torch.Tensor, euler_ddot: torch.Tensor | None = None):
     """The per-pose formulas the stacked maps replaced: angular velocity ``ω = E η̇`` and acceleration ``α = E η̈ + Ė η̇`` (base frame).
 
@@ -478,7 +494,7 @@ def _torch_only(monkeypatch):
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-@pytest.mark.parametrize("batch", [1, 4, 7, 43, 256])
+@pytest.mark.parametrize("batch", [1, 4, 7, 43, 256, 512])
 def test_numpy_path_equals_the_torch_path_to_the_bit(plant, monkeypatch, batch, dtype):
     """Forward and inverse dynamics on NumPy views (calls without autograd) give torch's bits, for
     one plant and for a PlantBatch, in float64 and float32."""
@@ -498,6 +514,30 @@ def test_numpy_path_equals_the_torch_path_to_the_bit(plant, monkeypatch, batch, 
     assert not numpy_ready(_rows(q))
     for out, call in zip(fast, calls):
         assert same(out, call())
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_numpy_path_keeps_the_signs_of_zeros(plant, monkeypatch, dtype):
+    """At rest at the home pose, with angles, rates and accelerations of +0 and −0 (a path's first
+    samples), both paths give the same bits, signs of zero included, for every dynamics call and an
+    RK4 step from rest."""
+    from hcdrnn.plant.dynamics import feedback_dynamics
+
+    zero = torch.tensor([0.0, -0.0], dtype=dtype)
+    signs = torch.cartesian_prod(*[zero] * 4)  # (16, 4): every sign pattern of roll, pitch, yaw and a rate
+    q = torch.tensor(HOME_POSE, dtype=dtype).repeat(16, 1)
+    q[:, 3:] = signs[:, :3]
+    qd = torch.zeros(16, 6, dtype=dtype)
+    qd[:, 2:] = signs[:, 3:]
+    forces = inverse_dynamics(q, qd, torch.zeros_like(q), plant)
+    bits = lambda x: x.contiguous().view(torch.int64 if dtype == torch.float64 else torch.int32)  # noqa: E731
+    calls = [lambda: (forward_dynamics(q, qd, forces, plant),), lambda: (inverse_dynamics(q, -qd, qd, plant),),
+             lambda: feedback_dynamics(q, qd, -qd, plant, lambda f: f.clamp(0.0, 16.0)),
+             lambda: rk4_step(q, qd, forces, 0.01, plant, substeps=2)]
+    fast = [call() for call in calls]
+    _torch_only(monkeypatch)
+    for out, call in zip(fast, calls):
+        assert all(torch.equal(bits(a), bits(b)) for a, b in zip(out, call()))
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])

@@ -69,28 +69,32 @@ def motion(geo: _Geometry, qd: np.ndarray, qdd: np.ndarray | None = None):
     acceleration (3, 1, B) of the platform from batch-last rates (6, B), as
     :func:`~hcdrnn.plant.dynamics._platform_motion`; the linear acceleration is None without ``qdd``
     (zero; the angular one then is ``Ė η̇``)."""
-    cp, sp, cy, sy = geo.cos[1], geo.sin[1], geo.cos[2], geo.sin[2]
-    dr, dp, dy = qd[3], qd[4], qd[5]
     rates = np.empty((6, 1, qd.shape[1]), qd.dtype)
     omega, alpha = rates[:3, 0], rates[3:, 0]
     _euler_map(geo, qd[3:], omega)
-    cy_dy, sy_dy = cy * dy, sy * dy
-    # The stacked rows of E and Ė hold −sin y: x + (−a) b is x − a b to the bit.
-    edot = (((-sy_dy) * cp - cy * sp * dp) * dr, (cy_dy * cp - sy * sp * dp) * dr, -cp * dp), (cy_dy * dp, sy_dy * dp, dr)
     if qdd is None:
-        np.subtract(edot[0][0], edot[1][0], out=alpha[0])
-        np.subtract(edot[0][1], edot[1][1], out=alpha[1])
-        np.multiply(edot[0][2], edot[1][2], out=alpha[2])
+        _euler_rate_product(geo, qd, alpha)
         return qd[:3, None], rates, None
     _euler_map(geo, qdd[3:], alpha)
-    alpha[0] += edot[0][0] - edot[1][0]
-    alpha[1] += edot[0][1] - edot[1][1]
-    alpha[2] += edot[0][2] * edot[1][2]
+    alpha += _euler_rate_product(geo, qd, np.empty_like(alpha))
     return qd[:3, None], rates, qdd[:3, None]
 
 
+def _euler_rate_product(geo: _Geometry, qd: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``Ė η̇`` (3, B) for batch-last rates (6, B), written into ``out`` (3, B)."""
+    cp, sp, cy, sy = geo.cos[1], geo.sin[1], geo.cos[2], geo.sin[2]
+    dr, dp, dy = qd[3], qd[4], qd[5]
+    cy_dy, sy_dy = cy * dy, sy * dy
+    # The stacked rows of Ė hold −sin y: (−sin y) dy is −(sin y dy) to the bit.
+    np.subtract(((-sy_dy) * cp - cy * sp * dp) * dr, cy_dy * dp, out=out[0])
+    np.subtract((cy_dy * cp - sy * sp * dp) * dr, sy_dy * dp, out=out[1])
+    np.multiply(-cp * dp, dr, out=out[2])
+    return out
+
+
 def _euler_map(geo: _Geometry, rates: np.ndarray, out: np.ndarray) -> None:
-    """``E(η) η̇`` for Euler rates (3, B), written into ``out`` (3, B); ``E``'s first column is ``R``'s."""
+    """``E(η) η̇`` for Euler rates (3, B), written into ``out`` (3, B); ``E``'s first column is ``R``'s,
+    and its stacked rows hold −sin y: x + (−a) b is x − a b to the bit."""
     (r00, r10, r20), (dr, dp, dy), cy, sy = geo.R[:, 0, 0], rates, geo.cos[2], geo.sin[2]
     np.subtract(r00 * dr, sy * dp, out=out[0])
     np.add(r10 * dr, cy * dp, out=out[1])

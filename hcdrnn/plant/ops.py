@@ -4,14 +4,16 @@ The stacked dynamics (:mod:`hcdrnn.plant.kinematics`, :mod:`hcdrnn.plant.dynamic
 against the namespace :func:`ops_of` picks for their operands. Torch spends a few microseconds on
 every call, NumPy under one, and a batch of a few dozen poses costs a dynamics call some 400 of them;
 so a forward or inverse dynamics call that needs no autograd runs on NumPy views of its tensors
-(:func:`numpy_ready`).
+(:func:`numpy_ready`), the rows of the forward and inverse dynamics in the arrangement of
+:mod:`hcdrnn.plant.numpy_path`.
 
 Both namespaces give the same bits. NumPy computes only what rounds the same everywhere: +, −, × and
-÷ element by element (IEEE 754 rounds each correctly), copies and views. What rounds as its
-implementation chooses is computed by torch, on the same memory (``torch.from_numpy``): reductions,
-whose order torch picks by shape; the square root, sine and cosine (torch's vectorised square root
-is not always correctly rounded); the matrix product and the linear solve. ``tests/test_plant.py``
-checks both paths for equal bits.
+÷ element by element (IEEE 754 rounds each correctly), copies and views, and sums of fewer than 8
+terms in a fixed order (:meth:`_NumpyOps.sum_in_order`: its reduction adds so few in order). What
+rounds as its implementation chooses is computed by torch, on the same memory (``torch.from_numpy``):
+other reductions, whose order torch picks by shape; the square root, sine and cosine (torch's
+vectorised square root is not always correctly rounded); the matrix product and the linear solve.
+``tests/test_plant.py`` checks both paths for equal bits.
 """
 
 from __future__ import annotations
