@@ -188,8 +188,9 @@ def track(
     ff = inverse_dynamics(ref.pose, ref.pose_dot, ref.pose_ddot, params, check=check_reference)  # (B, N, 6)
     if noise is None:
         noise = torch.zeros_like(ff)
-    samples = lambda x: x.permute(1, 2, 0).contiguous()  # noqa: E731  (B, N, 6) -> (N, 6, B)
-    *refs, push, pt = _backend_inputs(params, *(samples(x) for x in (ref.pose, ref.pose_dot, ref.pose_ddot, noise)))
+    # (B, N, 6) -> (N, 6, B): sample k's batch-last rows are [k]
+    samples = (x.permute(1, 2, 0).contiguous() for x in (ref.pose, ref.pose_dot, ref.pose_ddot, noise))
+    *refs, push, pt = _backend_inputs(params, *samples)
     empty = np.empty_like if isinstance(refs[0], np.ndarray) else torch.empty_like
     rows = {k: empty(refs[0]) for k in ("pose", "pose_dot", "pose_ddot", "forces")}
     out = {k: torch.as_tensor(v).permute(2, 0, 1) for k, v in rows.items()}  # (B, N, 6) views
@@ -213,7 +214,8 @@ def track(
         _check_samples(out, params, checked, k)
         check_state(torch.as_tensor(q).T, torch.as_tensor(qd).T, params, k)  # the state of sample k, recorded or not
         raise
-    out = {k: torch.empty_like(ff).copy_(v) for k, v in out.items()}  # laid out as ff (its records' sums round so)
+    # Copies laid out as ff: the records' force-variance sums (NumPy's, over their layout) round so.
+    out = {k: torch.empty_like(ff).copy_(v) for k, v in out.items()}
     out["forces_feedforward"] = ff
     out["forces_excitation"] = noise
     return out

@@ -17,8 +17,9 @@ Implementation note: the hot path works batch-last on vector fields stacked comp
 on the CPU is slow at reductions over a trailing dimension of size 3 and at broadcasting along the
 innermost dimension (``bench/bench_plant.py`` measures the result). Each stacked expression rounds
 as the same formula on separate components does (``kinematics._cross`` and its neighbours). A call
-that needs no autograd, on a batch of at most ``ops.NUMPY_MAX_BATCH`` poses, runs the same code on
-NumPy views of its tensors, with the same bits (:mod:`hcdrnn.plant.ops`).
+that needs no autograd, on a batch of at most ``ops.NUMPY_MAX_BATCH`` poses, runs on NumPy views of
+its tensors, with the same bits (:mod:`hcdrnn.plant.ops`): the forward and inverse dynamics' rows in
+the arrangement of :mod:`hcdrnn.plant.numpy_path`, the rest as the same code.
 """
 
 from __future__ import annotations
