@@ -416,6 +416,22 @@ def test_contract_rounds_as_the_batched_matmul(batch):
     assert same(_contract(a, x[None], 1).T, (am @ x.T[..., None])[..., 0])
 
 
+@pytest.mark.parametrize("batch", [1, 7, 43, 512])
+@pytest.mark.parametrize("terms", [3, 6, 9])
+def test_numpy_sum_in_order_adds_as_torch_does(batch, terms):
+    """NumPy's in-order sum (one reduction below 8 terms) gives torch's term-by-term bits, signs of
+    zero included, over the leading dimension and the one before the batch."""
+    from hcdrnn.plant.ops import NUMPY, TORCH
+
+    g = torch.Generator().manual_seed(batch + terms)
+    x = torch.randn(terms, 6, terms, batch, generator=g, dtype=DT) * 10 ** torch.randn(terms, 6, terms, batch, generator=g, dtype=DT)
+    x[torch.rand(x.shape, generator=g) < 0.2] = 0.0
+    x[torch.rand(x.shape, generator=g) < 0.2] = -0.0
+    for dim in (0, 2):
+        want = TORCH.sum_in_order(x, dim).contiguous().view(torch.int64)
+        assert torch.equal(torch.from_numpy(NUMPY.sum_in_order(x.numpy(), dim)).contiguous().view(torch.int64), want)
+
+
 def _angular_motion_reference(euler: torch.Tensor, euler_dot: torch.Tensor, euler_ddot: torch.Tensor | None = None):
     """The per-pose formulas the stacked maps replaced: angular velocity ``ω = E η̇`` and acceleration ``α = E η̈ + Ė η̇`` (base frame).
 
@@ -478,7 +494,7 @@ def _torch_only(monkeypatch):
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-@pytest.mark.parametrize("batch", [1, 4, 7, 43, 256])
+@pytest.mark.parametrize("batch", [1, 4, 7, 43, 256, 512])
 def test_numpy_path_equals_the_torch_path_to_the_bit(plant, monkeypatch, batch, dtype):
     """Forward and inverse dynamics on NumPy views (calls without autograd) give torch's bits, for
     one plant and for a PlantBatch, in float64 and float32."""
@@ -501,6 +517,30 @@ def test_numpy_path_equals_the_torch_path_to_the_bit(plant, monkeypatch, batch, 
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_numpy_path_keeps_the_signs_of_zeros(plant, monkeypatch, dtype):
+    """At rest at the home pose, with angles, rates and accelerations of +0 and −0 (a path's first
+    samples), both paths give the same bits, signs of zero included, for every dynamics call and an
+    RK4 step from rest."""
+    from hcdrnn.plant.dynamics import feedback_dynamics
+
+    zero = torch.tensor([0.0, -0.0], dtype=dtype)
+    signs = torch.cartesian_prod(*[zero] * 4)  # (16, 4): every sign pattern of roll, pitch, yaw and a rate
+    q = torch.tensor(HOME_POSE, dtype=dtype).repeat(16, 1)
+    q[:, 3:] = signs[:, :3]
+    qd = torch.zeros(16, 6, dtype=dtype)
+    qd[:, 2:] = signs[:, 3:]
+    forces = inverse_dynamics(q, qd, torch.zeros_like(q), plant)
+    bits = lambda x: x.contiguous().view(torch.int64 if dtype == torch.float64 else torch.int32)  # noqa: E731
+    calls = [lambda: (forward_dynamics(q, qd, forces, plant),), lambda: (inverse_dynamics(q, -qd, qd, plant),),
+             lambda: feedback_dynamics(q, qd, -qd, plant, lambda f: f.clamp(0.0, 16.0)),
+             lambda: rk4_step(q, qd, forces, 0.01, plant, substeps=2)]
+    fast = [call() for call in calls]
+    _torch_only(monkeypatch)
+    for out, call in zip(fast, calls):
+        assert all(torch.equal(bits(a), bits(b)) for a, b in zip(out, call()))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("batch", [1, 7, 16, 43, 300, 2049])
 def test_one_sum_over_stacked_leg_terms_adds_each_part_as_its_own_sum(batch, dtype):
     """The mass matrix sums its leg terms (6, B), (3, 6, B) and (3, 3, 6, B) stacked, in one call:
@@ -519,13 +559,13 @@ def test_one_sum_over_stacked_leg_terms_adds_each_part_as_its_own_sum(batch, dty
 def test_blocked_inverse_dynamics_equals_one_block_to_the_bit(plant, monkeypatch, shape):
     """Inverse dynamics in blocks of poses (the last one taking the remainder) gives the bits and the
     memory layout of one call on the whole batch, and its checks name a bad pose by its place in it."""
-    import hcdrnn.plant.dynamics as dynamics
+    import hcdrnn.plant.kinematics as kinematics
     from hcdrnn.plant.kinematics import _rows
 
     q, qd, qdd = (x.reshape(*shape, 6) for x in random_states(math.prod(shape), seed=len(shape)))
     whole = inverse_dynamics(q, qd, qdd, plant)
-    monkeypatch.setattr(dynamics, "BLOCK_ROWS", 16)
-    assert len(dynamics._blocks([_rows(q)], plant)) == math.prod(shape) // 16
+    monkeypatch.setattr(kinematics, "BLOCK_ROWS", 16)
+    assert len(kinematics._blocks([_rows(q)], plant)) == math.prod(shape) // 16
     blocked = inverse_dynamics(q, qd, qdd, plant)
     assert torch.equal(blocked, whole) and blocked.stride() == whole.stride()  # laid out as one solve's result
     far = q.clone()
@@ -533,6 +573,19 @@ def test_blocked_inverse_dynamics_equals_one_block_to_the_bit(plant, monkeypatch
     where = str(tuple(int(i) - 1 for i in shape))
     with pytest.raises(WorkspaceError, match=rf"at sample {re.escape(where)} has length"):
         inverse_dynamics(far, qd, qdd, plant)
+
+
+@pytest.mark.parametrize("shape", [(40,), (4, 12), (71,)])
+def test_blocked_inverse_kinematics_equals_one_block_to_the_bit(plant, monkeypatch, shape):
+    """Inverse kinematics in blocks of poses gives the lengths and unit vectors, bits and memory
+    layout, of one call on the whole batch."""
+    import hcdrnn.plant.kinematics as kinematics
+
+    q = random_states(math.prod(shape), seed=len(shape))[0].reshape(*shape, 6)
+    whole = inverse_kinematics(q, plant)
+    monkeypatch.setattr(kinematics, "BLOCK_ROWS", 16)
+    blocked = inverse_kinematics(q, plant)
+    assert all(torch.equal(a, b) and a.stride() == b.stride() for a, b in zip(blocked, whole))
 
 
 @pytest.mark.parametrize("numpy_path", [True, False])

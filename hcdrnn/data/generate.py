@@ -27,10 +27,10 @@ from tqdm.auto import tqdm
 from hcdrnn import __version__
 from hcdrnn.data.dataset import Dataset, TrajectoryRecord
 from hcdrnn.errors import ConfigError, WorkspaceError
-from hcdrnn.plant.dynamics import feedback_dynamics, inverse_dynamics
-from hcdrnn.plant.kinematics import check_workspace, inverse_kinematics
+from hcdrnn.plant.dynamics import _backend_inputs, _forward_rows, _inverse_rows, _posed, inverse_dynamics
+from hcdrnn.plant.kinematics import check_finite, check_workspace, inverse_kinematics
 from hcdrnn.plant.params import StewartParams, default_params
-from hcdrnn.plant.simulate import check_dt, check_state, first_failed_step, rk4_step
+from hcdrnn.plant.simulate import check_dt, check_state, first_failed_step, rk4_rows
 from hcdrnn.plant.trajectories import (
     HOME_POSE,
     PAPER_TRAJECTORIES,
@@ -106,7 +106,9 @@ def _force_bounds(params: StewartParams) -> tuple[float, float]:
 
 def feasible_paths(params: StewartParams, cfg: GeneratorConfig, generator: torch.Generator, duration: float) -> Trajectory:
     """Draw random paths until ``cfg.trajectories`` of them are feasible: legs within their limits
-    and feed-forward forces at least ``force_margin`` inside the force bounds. Drawn in batches."""
+    and feed-forward forces at least ``force_margin`` inside the force bounds. Drawn in batches; the
+    paths within the leg limits get their inverse dynamics in order, as many at a time as are still
+    needed (the first feasible ones of a batch, as all at once, in less time)."""
     lo, hi = _force_bounds(params)
     kept: list[Trajectory] = []
     count, attempts, drawn, outside = 0, 0, 0, 0
@@ -127,11 +129,13 @@ def feasible_paths(params: StewartParams, cfg: GeneratorConfig, generator: torch
         if params.leg_length_max is not None:
             ok &= (length <= params.leg_length_max).all(-1).all(-1)
         drawn, outside = drawn + len(ok), outside + int((~ok).sum())
-        ff = inverse_dynamics(cand.pose[ok], cand.pose_dot[ok], cand.pose_ddot[ok], params)
-        inside = ((ff >= lo + cfg.force_margin) & (ff <= hi - cfg.force_margin)).all(-1).all(-1)
-        idx = ok.nonzero().squeeze(-1)[inside]
-        kept.append(Trajectory(cand.t, cand.pose[idx], cand.pose_dot[idx], cand.pose_ddot[idx], cand.name))
-        count += len(idx)
+        within = ok.nonzero().squeeze(-1)
+        while len(within) and count < cfg.trajectories:
+            chunk, within = within[: cfg.trajectories - count], within[cfg.trajectories - count:]
+            ff = inverse_dynamics(cand.pose[chunk], cand.pose_dot[chunk], cand.pose_ddot[chunk], params)
+            idx = chunk[((ff >= lo + cfg.force_margin) & (ff <= hi - cfg.force_margin)).all(-1).all(-1)]
+            kept.append(Trajectory(cand.t, cand.pose[idx], cand.pose_dot[idx], cand.pose_ddot[idx], cand.name))
+            count += len(idx)
     cat = lambda name: torch.cat([getattr(k, name) for k in kept])[: cfg.trajectories]  # noqa: E731
     return Trajectory(kept[0].t, cat("pose"), cat("pose_dot"), cat("pose_ddot"), "excitation")
 
@@ -147,12 +151,14 @@ def excitation_noise(shape: tuple[int, int], n_steps: int, cfg: GeneratorConfig,
     white = torch.randn(batch, n_steps, shape[1], generator=generator, dtype=torch.float64)
     # Stationary std of x_k = α x_{k-1} + √(1−α²) w_k equals that of w; scale to the drawn amplitude.
     gain = torch.sqrt(1 - alpha**2)
-    out = torch.empty_like(white)
-    state = torch.randn(batch, shape[1], generator=generator, dtype=torch.float64) * amp[:, None]
-    for k in range(n_steps):  # a recursion over time, batched over paths and legs
-        state = alpha * state + gain * white[:, k] * amp[:, None]
+    drive = (gain[:, None] * white * amp[:, None, None]).numpy()  # √(1−α²) w_k, scaled (B, N, 6)
+    out = np.empty_like(drive)
+    state = (torch.randn(batch, shape[1], generator=generator, dtype=torch.float64) * amp[:, None]).numpy()
+    a = alpha.numpy()
+    for k in range(n_steps):  # a recursion over time, batched over paths and legs (NumPy: fewer microseconds)
+        state = a * state + drive[:, k]
         out[:, k] = state
-    return out
+    return torch.from_numpy(out)
 
 
 def track(
@@ -161,40 +167,63 @@ def track(
     cfg: GeneratorConfig,
     noise: torch.Tensor | None = None,
     progress: tqdm | None = None,
+    *,
+    check_reference: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Drive the plant along ``ref`` (B, N, 6) with feed-forward + feedback + ``noise``.
 
     Returns (B, N, 6) tensors: pose, pose_dot, pose_ddot (at each sample, under the force applied
-    from it), forces (applied, clipped), forces_feedforward and forces_excitation.
+    from it), forces (applied, clipped), forces_feedforward and forces_excitation. The feed-forward
+    inverse dynamics checks ``ref`` (finite, legs within their limits, a well-conditioned Jacobian;
+    :class:`~hcdrnn.errors.WorkspaceError`) unless ``check_reference`` is False: for a caller that
+    has checked it.
+
+    Each sample is :func:`~hcdrnn.plant.feedback_dynamics` and :func:`~hcdrnn.plant.rk4_step` (the
+    same bits), composed on batch-last rows (6, B) of (N, 6, B) arrays: NumPy views where the
+    dynamics would take them, so the loop converts nothing per sample.
     """
     lo, hi = _force_bounds(params)
     wn = 2 * math.pi * cfg.feedback_bandwidth
     kp, kd = wn**2, 2 * wn
-    ff = inverse_dynamics(ref.pose, ref.pose_dot, ref.pose_ddot, params)  # (B, N, 6)
+    ff = inverse_dynamics(ref.pose, ref.pose_dot, ref.pose_ddot, params, check=check_reference)  # (B, N, 6)
     if noise is None:
         noise = torch.zeros_like(ff)
-    q, qd = ref.pose[:, 0], ref.pose_dot[:, 0]  # start on the path, at its velocity
-    out = {k: torch.empty_like(ff) for k in ("pose", "pose_dot", "pose_ddot", "forces")}
+    # (B, N, 6) -> (N, 6, B): sample k's batch-last rows are [k]
+    samples = (x.permute(1, 2, 0).contiguous() for x in (ref.pose, ref.pose_dot, ref.pose_ddot, noise))
+    *refs, push, pt = _backend_inputs(params, *samples)
+    empty = np.empty_like if isinstance(refs[0], np.ndarray) else torch.empty_like
+    rows = {k: empty(refs[0]) for k in ("pose", "pose_dot", "pose_ddot", "forces")}
+    out = {k: torch.as_tensor(v).permute(2, 0, 1) for k, v in rows.items()}  # (B, N, 6) views
+    q, qd = refs[0][0], refs[1][0]  # start on the path, at its velocity
     checked = 0  # samples [0, checked) passed the workspace check
     try:
         for k in range(ff.shape[1]):
-            desired = ref.pose_ddot[:, k] + kp * (ref.pose[:, k] - q) + kd * (ref.pose_dot[:, k] - qd)
-            force, accel = feedback_dynamics(q, qd, desired, params, lambda f: (f + noise[:, k]).clamp(lo, hi))
-            out["pose"][:, k], out["pose_dot"][:, k], out["forces"][:, k], out["pose_ddot"][:, k] = q, qd, force, accel
+            desired = refs[2][k] + kp * (refs[0][k] - q) + kd * (refs[1][k] - qd)
+            posed = _posed(q, pt)
+            force = _clamp(_inverse_rows(posed, qd, desired, pt).T + push[k], lo, hi)
+            accel = _forward_rows(posed, qd, force, pt)
+            rows["pose"][k], rows["pose_dot"][k], rows["forces"][k], rows["pose_ddot"][k] = q, qd, force, accel
             if (k + 1) % CHECK_EVERY == 0:
                 checked = _check_samples(out, params, checked, k + 1)
             if k + 1 < ff.shape[1]:
-                q, qd = rk4_step(q, qd, force, cfg.dt, params, substeps=cfg.substeps, accel=accel)
+                q, qd = rk4_rows(q, qd, force, cfg.dt, pt, substeps=cfg.substeps, accel=accel)
             if progress is not None:
-                progress.update(q.shape[0])
+                progress.update(q.shape[-1])
         _check_samples(out, params, checked, ff.shape[1])
     except RuntimeError:  # a solve on a state far outside the workspace: name the first bad sample
         _check_samples(out, params, checked, k)
-        check_state(q, qd, params, k)  # the state of sample k, recorded or not
+        check_state(torch.as_tensor(q).T, torch.as_tensor(qd).T, params, k)  # the state of sample k, recorded or not
         raise
+    # Copies laid out as ff: the records' force-variance sums (NumPy's, over their layout) round so.
+    out = {k: torch.empty_like(ff).copy_(v) for k, v in out.items()}
     out["forces_feedforward"] = ff
     out["forces_excitation"] = noise
     return out
+
+
+def _clamp(x, lo: float, hi: float):
+    """``x`` clamped to ``[lo, hi]`` by torch (on a NumPy array's memory: the same bits)."""
+    return x.clamp(lo, hi) if isinstance(x, torch.Tensor) else torch.from_numpy(x).clamp(lo, hi).numpy()
 
 
 # The tracking loop checks the workspace once per this many samples, vectorised over the block (a
@@ -265,6 +294,8 @@ def generate_dataset(
     for p in paper:
         try:
             check_workspace(p.pose, params)
+            check_finite(p.pose_dot, "pose rate")
+            check_finite(p.pose_ddot, "pose acceleration")
         except WorkspaceError as exc:
             raise WorkspaceError(f"the paper's path {p.name!r} leaves this plant's workspace: {exc}") from exc
     try:  # every random path starts at rest at the home pose
@@ -283,7 +314,8 @@ def generate_dataset(
         noise = torch.cat((noise, torch.zeros(len(paper), n_steps, 6, dtype=noise.dtype)))
     with tqdm(total=refs.pose.shape[0] * n_steps, unit="sample", desc="simulating", disable=not progress,
               leave=False, mininterval=0.5) as bar:
-        run = track(refs, params, cfg, noise, bar)
+        # Checked: the paper's paths above, the random ones by feasible_paths' inverse dynamics.
+        run = track(refs, params, cfg, noise, bar, check_reference=False)
     records = [_record(refs, run, i, n_excitation, f"excitation_{i:03d}", "train" if i in train else "test", "excitation")
                for i in range(n)]
     records += [_record(refs, run, n + j, length, f"paper_{p.name}", "test", p.name)

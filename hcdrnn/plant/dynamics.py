@@ -17,18 +17,21 @@ Implementation note: the hot path works batch-last on vector fields stacked comp
 on the CPU is slow at reductions over a trailing dimension of size 3 and at broadcasting along the
 innermost dimension (``bench/bench_plant.py`` measures the result). Each stacked expression rounds
 as the same formula on separate components does (``kinematics._cross`` and its neighbours). A call
-that needs no autograd, on a batch of at most ``ops.NUMPY_MAX_BATCH`` poses, runs the same code on
-NumPy views of its tensors, with the same bits (:mod:`hcdrnn.plant.ops`).
+that needs no autograd, on a batch of at most ``ops.NUMPY_MAX_BATCH`` poses, runs on NumPy views of
+its tensors, with the same bits (:mod:`hcdrnn.plant.ops`): the forward and inverse dynamics' rows in
+the arrangement of :mod:`hcdrnn.plant.numpy_path`, the rest as the same code.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from hcdrnn.errors import ConfigError
 from hcdrnn.shapes import broadcast_shapes
 from hcdrnn.plant.kinematics import (
     _angular_rows,
+    _blocks,
     _cross,
     _dot,
     _euler_accel_rows,
@@ -44,6 +47,7 @@ from hcdrnn.plant.kinematics import (
     check_legs,
     euler_rate_matrix,
 )
+from hcdrnn.plant import numpy_path
 from hcdrnn.plant.ops import numpy_ready, ops_of
 from hcdrnn.plant.params import PlantBatch, PlantTensors, StewartParams
 
@@ -146,32 +150,20 @@ def inverse_dynamics(
     return (forces[0] if len(forces) == 1 else torch.cat([f.T for f in forces], 1).T).reshape(*shape, 6)
 
 
-# Inverse dynamics of more poses than this runs in blocks of this many (the last one takes the
-# remainder), whose temporaries stay in the CPU's cache. Each pose is computed on its own, and the
-# size is a multiple of torch's vector loops (16 doubles), so the poses that fall to the loops'
-# scalar tails are those of the whole batch: the same bits (blocks of 8 or 24 poses would differ).
-BLOCK_ROWS = 2048
-
-
-def _blocks(rows: list[torch.Tensor], params: StewartParams | PlantBatch) -> list[list[torch.Tensor]]:
-    """Batch-last rows (d, B) split into contiguous column blocks of ``BLOCK_ROWS``, the last one longer
-    (one block, the rows themselves: for a :class:`PlantBatch`, whose parameters are per row, and
-    under ``torch.compile``)."""
-    batch = rows[0].shape[1]
-    if batch <= BLOCK_ROWS or isinstance(params, PlantBatch) or torch.compiler.is_compiling():
-        return [rows]
-    bounds = [*range(0, batch - BLOCK_ROWS + 1, BLOCK_ROWS), batch]  # the last block takes the remainder
-    return [[r[:, i:j].contiguous() for r in rows] for i, j in zip(bounds, bounds[1:])]
-
-
 def _posed(q, pt: PlantTensors) -> tuple[_Geometry, torch.Tensor]:
-    """The leg geometry of batch-last poses ``q`` (6, B) and ``J_x`` stacked (:func:`_jacobian_cols`)."""
+    """The leg geometry of batch-last poses ``q`` (6, B) and ``J_x`` stacked (:func:`_jacobian_cols`)
+    (NumPy arrays: :func:`hcdrnn.plant.numpy_path.posed`, the same bits)."""
+    if isinstance(q, np.ndarray):
+        return numpy_path.posed(q, pt)
     geo = _geometry(q, pt)
     return geo, _jacobian_cols(geo)
 
 
 def _inverse_rows(posed: tuple, qd, qdd, pt: PlantTensors):
-    """Leg forces (B, 6) for batch-last rates and accelerations (6, B) at the poses of ``posed``."""
+    """Leg forces (B, 6) for batch-last rates and accelerations (6, B) at the poses of ``posed``
+    (NumPy arrays: :func:`hcdrnn.plant.numpy_path.inverse_rows`, the same bits)."""
+    if isinstance(qd, np.ndarray):
+        return numpy_path.inverse_rows(posed, qd, qdd, pt)
     geo, jcols = posed
     w = _wrench(geo, pt, *_platform_motion(geo, qd, qdd))
     xp = ops_of(w)
@@ -179,11 +171,11 @@ def _inverse_rows(posed: tuple, qd, qdd, pt: PlantTensors):
 
 
 def _backend_inputs(params: StewartParams | PlantBatch, *rows: torch.Tensor) -> tuple:
-    """``rows`` (batch-last (d, B) tensors) and the plant's parameters, as NumPy views where
+    """``rows`` (batch-last (..., d, B) tensors) and the plant's parameters, as NumPy views where
     :func:`~hcdrnn.plant.ops.numpy_ready` (the same bits, fewer microseconds), else as they are."""
     dtype = rows[0].dtype
     pt = params.tensors(dtype, rows[0].device)
-    _check_rows(pt, rows[0].shape[1])
+    _check_rows(pt, rows[0].shape[-1])
     if numpy_ready(*rows):
         return (*(r.detach().numpy() for r in rows), params.arrays(dtype))
     return (*rows, pt)
@@ -193,13 +185,10 @@ def _contract(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
     """``Σ_k a_k b_k`` over ``dim`` (broadcasting), added in order from 0 as a batched matmul does.
 
     ``torch.sum`` over a dimension may add in another order when the batch is small, so the terms
-    are added one at a time: the same bits as ``@`` on the (B, n, n) form.
+    are added one at a time (:meth:`~hcdrnn.plant.ops._TorchOps.sum_in_order`): the same bits as
+    ``@`` on the (B, n, n) form.
     """
-    terms = ops_of(a).unbind(a * b, dim)
-    acc = terms[0] + 0.0
-    for t in terms[1:]:
-        acc += t  # in place: ``acc`` is this function's own array
-    return acc
+    return ops_of(a).sum_in_order(a * b, dim)
 
 
 def _jacobian_cols(geo: _Geometry) -> torch.Tensor:
@@ -274,7 +263,10 @@ def _batched(rows, shape: torch.Size) -> torch.Tensor:
 
 
 def _forward_rows(posed: tuple, qd, load, pt: PlantTensors):
-    """Pose acceleration (6, B) for batch-last rates and leg loads (6, B) at the poses of ``posed``."""
+    """Pose acceleration (6, B) for batch-last rates and leg loads (6, B) at the poses of ``posed``
+    (NumPy arrays: :func:`hcdrnn.plant.numpy_path.forward_rows`, the same bits)."""
+    if isinstance(qd, np.ndarray):
+        return numpy_path.forward_rows(posed, qd, load, pt)
     geo, jcols = posed
     xp = ops_of(qd)
     # With p̈ = 0 and η̈ = 0 (so α = Ė η̇): M_x [p̈; α − Ė η̇] = J_xᵀ (F + d) − w0.

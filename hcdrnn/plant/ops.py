@@ -4,14 +4,16 @@ The stacked dynamics (:mod:`hcdrnn.plant.kinematics`, :mod:`hcdrnn.plant.dynamic
 against the namespace :func:`ops_of` picks for their operands. Torch spends a few microseconds on
 every call, NumPy under one, and a batch of a few dozen poses costs a dynamics call some 400 of them;
 so a forward or inverse dynamics call that needs no autograd runs on NumPy views of its tensors
-(:func:`numpy_ready`).
+(:func:`numpy_ready`), the rows of the forward and inverse dynamics in the arrangement of
+:mod:`hcdrnn.plant.numpy_path`.
 
 Both namespaces give the same bits. NumPy computes only what rounds the same everywhere: +, −, × and
-÷ element by element (IEEE 754 rounds each correctly), copies and views. What rounds as its
-implementation chooses is computed by torch, on the same memory (``torch.from_numpy``): reductions,
-whose order torch picks by shape; the square root, sine and cosine (torch's vectorised square root
-is not always correctly rounded); the matrix product and the linear solve. ``tests/test_plant.py``
-checks both paths for equal bits.
+÷ element by element (IEEE 754 rounds each correctly), copies and views, and sums of fewer than 8
+terms in a fixed order (:meth:`_NumpyOps.sum_in_order`: its reduction adds so few in order). What
+rounds as its implementation chooses is computed by torch, on the same memory (``torch.from_numpy``):
+other reductions, whose order torch picks by shape; the square root, sine and cosine (torch's
+vectorised square root is not always correctly rounded); the matrix product and the linear solve.
+``tests/test_plant.py`` checks both paths for equal bits.
 """
 
 from __future__ import annotations
@@ -52,6 +54,11 @@ class _TorchOps:
     @staticmethod
     def sum(x: torch.Tensor, dim: int, keepdim: bool = False) -> torch.Tensor:
         return x.sum(dim, keepdim=keepdim)
+
+    @staticmethod
+    def sum_in_order(x: torch.Tensor, dim: int) -> torch.Tensor:
+        """``(((0 + x_0) + x_1) + …)`` over ``dim``: the terms added one at a time, as a batched matmul adds."""
+        return _add_in_order(x.unbind(dim))
 
     @staticmethod
     def permute(x: torch.Tensor, *dims: int) -> torch.Tensor:
@@ -115,6 +122,14 @@ def cholesky_solve_unrolled(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.stack(x, -1)
 
 
+def _add_in_order(terms):
+    """``(((0 + t_0) + t_1) + …)`` of tensors or arrays of one shape."""
+    acc = terms[0] + 0.0
+    for t in terms[1:]:
+        acc += t  # in place: ``acc`` is this function's own array
+    return acc
+
+
 def _by_torch(fn):
     """``fn`` of torch applied to one or two NumPy arrays (on their memory)."""
     wrap = torch.from_numpy
@@ -144,6 +159,14 @@ class _NumpyOps:
     @staticmethod
     def cat(arrays, dim: int = 0) -> np.ndarray:
         return np.concatenate(arrays, axis=dim)
+
+    @staticmethod
+    def sum_in_order(x: np.ndarray, dim: int) -> np.ndarray:
+        """``(((0 + x_0) + x_1) + …)`` over ``dim``, in one reduction: NumPy adds a reduction of fewer than
+        8 terms in order (its pairwise summation starts at 8; ``tests/test_plant.py`` checks the bits)."""
+        if x.shape[dim] >= 8:
+            return _add_in_order(_NumpyOps.unbind(x, dim))
+        return np.add.reduce(x, axis=dim, initial=0.0)
 
     @staticmethod
     def stack(arrays, dim: int = 0) -> np.ndarray:
