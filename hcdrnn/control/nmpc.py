@@ -719,7 +719,7 @@ class _NumpySolver:
       step path, started from the previous solve's slacks and multipliers where there was one), and a
       range-space check confirms that set (:meth:`_verify`: the set's minimiser, with one step of iterative
       refinement, meets every other limit and every multiplier is rightly signed, the KKT conditions). Where
-      the check fails (degenerate limits; none of the 104 such steps of the step path), the primal
+      the check fails (degenerate limits; none of the 103 such steps of the step path), the primal
       active-set rounds of the reference start from the named set (:meth:`_crash`) instead of ``δ = 0``,
       where the reference adds one limit per round (up to 2·H_u·6 of them at a raw step of the reference),
       and end, as the reference's, at the exact constrained minimiser;
