@@ -1,13 +1,13 @@
 """The array operations of the plant's hot path, for torch tensors and for NumPy arrays.
 
-The stacked dynamics (:mod:`hcdrnn.plant.kinematics`, :mod:`hcdrnn.plant.dynamics`) are written once,
+The stacked dynamics (:mod:`hcdrnn.plant.kinematics`, :mod:`hcdrnn.plant.dynamics`) are written
 against the namespace :func:`ops_of` picks for their operands. Torch spends a few microseconds on
 every call, NumPy under one, and a batch of a few dozen poses costs a dynamics call some 400 of them;
 so a forward or inverse dynamics call that needs no autograd runs on NumPy views of its tensors
-(:func:`numpy_ready`), the rows of the forward and inverse dynamics in the arrangement of
-:mod:`hcdrnn.plant.numpy_path`.
+(:func:`numpy_ready`): its rows in the arrangement of :mod:`hcdrnn.plant.numpy_path`, which takes from
+here what must round as torch rounds (:class:`_NumpyOps`); the stacked code itself runs on torch.
 
-Both namespaces give the same bits. NumPy computes only what rounds the same everywhere: +, −, × and
+Both paths give the same bits. NumPy computes only what rounds the same everywhere: +, −, × and
 ÷ element by element (IEEE 754 rounds each correctly), copies and views, and sums of fewer than 8
 terms in a fixed order (:meth:`_NumpyOps.sum_in_order`: its reduction adds so few in order). What
 rounds as its implementation chooses is computed by torch, on the same memory (``torch.from_numpy``):
@@ -136,29 +136,14 @@ def _by_torch(fn):
     return lambda a, b=None: (fn(wrap(a)) if b is None else fn(wrap(a), wrap(b))).numpy()
 
 
-def _sum_by_torch(x: np.ndarray, dim: int, keepdim: bool = False) -> np.ndarray:
-    """``torch.sum`` of a NumPy array over ``dim`` (on its memory)."""
-    return torch.from_numpy(x).sum(dim, keepdim).numpy()
-
-
 class _NumpyOps:
-    """The same operations on NumPy arrays, with torch's rounding (see the module docstring)."""
+    """The operations that the NumPy path (:mod:`hcdrnn.plant.numpy_path`, and the dynamics' checks on its
+    results) takes from this module, on NumPy arrays with torch's rounding (see the module docstring)."""
 
-    where = staticmethod(np.where)
-    zeros_like = staticmethod(np.zeros_like)
     sqrt = staticmethod(_by_torch(torch.sqrt))
     cos = staticmethod(_by_torch(torch.cos))
     sin = staticmethod(_by_torch(torch.sin))
-    sum = staticmethod(_sum_by_torch)
-    matmul = staticmethod(_by_torch(torch.matmul))
     solve = staticmethod(_by_torch(torch.linalg.solve))
-    solve_spd = solve  # (never compiled: torch.compile traces the torch path)
-    _eye = np.eye(3, dtype=bool)[:, :, None]
-    _indices: dict = {}
-
-    @staticmethod
-    def cat(arrays, dim: int = 0) -> np.ndarray:
-        return np.concatenate(arrays, axis=dim)
 
     @staticmethod
     def sum_in_order(x: np.ndarray, dim: int) -> np.ndarray:
@@ -169,17 +154,6 @@ class _NumpyOps:
         return np.add.reduce(x, axis=dim, initial=0.0)
 
     @staticmethod
-    def stack(arrays, dim: int = 0) -> np.ndarray:
-        """Stacked along a new dimension ``dim`` (assigned into one buffer, faster than ``np.stack``)."""
-        shape = arrays[0].shape
-        dim %= len(shape) + 1
-        out = np.empty((*shape[:dim], len(arrays), *shape[dim:]), dtype=arrays[0].dtype)
-        lead = (slice(None),) * dim
-        for i, a in enumerate(arrays):
-            out[lead + (i,)] = a
-        return out
-
-    @staticmethod
     def unbind(x: np.ndarray, dim: int = 0) -> tuple[np.ndarray, ...]:
         """The views along ``dim`` (another than the first: by indexing, faster than transposing)."""
         dim %= x.ndim
@@ -188,21 +162,9 @@ class _NumpyOps:
         lead = (slice(None),) * dim
         return tuple([x[lead + (i,)] for i in range(x.shape[dim])])
 
-    @classmethod
-    def take(cls, x: np.ndarray, index: tuple[int, ...]) -> np.ndarray:
-        """The entries ``index`` of the first dimension (``torch.index_select``)."""
-        array = cls._indices.get(index)
-        if array is None:
-            array = cls._indices[index] = np.array(index)
-        return x.take(array, axis=0)
-
     @staticmethod
     def permute(x: np.ndarray, *dims: int) -> np.ndarray:
         return x.transpose(dims)
-
-    @classmethod
-    def eye3(cls, like: np.ndarray) -> np.ndarray:
-        return cls._eye
 
 
 TORCH, NUMPY = _TorchOps(), _NumpyOps()
