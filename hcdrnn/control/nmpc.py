@@ -552,21 +552,19 @@ class NMPCController:
 
     def _previous_force(self, measurement: Measurement) -> np.ndarray:
         """``u(t−1)`` (B, 6) put inside the box: the measurement's ``last_forces``, its non-finite entries the forces
-        returned last (at the first step after ``reset``, ``initial_force`` if given); the map of
-        :meth:`NMPCProblem.clip_previous`, in NumPy."""
+        returned last (at the first step after ``reset``, ``initial_force`` if given); the box clamp is
+        :meth:`_NumpySolver.clip_previous`, the NumPy twin of :meth:`NMPCProblem.clip_previous`."""
         p = self.problem
         if self._last is None and self.initial_force is not None:
             u = torch.as_tensor(self.initial_force, dtype=p.dtype).expand_as(measurement.last_forces)
         else:
             u = measurement.last_forces
         u = to_numpy(u, p.dtype).reshape(-1, 6)
-        finite = np.isfinite(u)
-        if not _every(finite):
-            if self._last is not None:
+        if self._last is not None:
+            finite = np.isfinite(u)
+            if not _every(finite):
                 u = np.where(finite, u, self._last)
-            u = np.nan_to_num(u, nan=0.0)  # as torch.nan_to_num: NaN to 0, ±inf to the largest finite numbers
-        npy = _NumpySolver.of(p)
-        return np.minimum(np.maximum(u, npy.u_min), npy.u_max)
+        return _NumpySolver.of(p).clip_previous(u)
 
     def _targets(self, measurement: Measurement, reference: ReferenceWindow) -> np.ndarray:
         """``R(t+1) … R(t+H_p)`` (B, H_p, 6): the path, or its reference trajectory (``reference_smoothing``)."""
