@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from hcdrnn.control import LinearPredictor, NMPCController, NMPCProblem
-from hcdrnn.control.nmpc import _QP, _NumpySolver, _tolerances
+from hcdrnn.control import qp_kernel
+from hcdrnn.control.nmpc import _NumpySolver, _tolerances
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_bench_nmpc import random_array, random_context  # noqa: E402
@@ -131,8 +132,9 @@ def test_numpy_active_set_step_equals_torch():
 
 
 def test_free_step_is_the_active_set_solution_when_no_limit_binds():
-    """With loose limits the damped Gauss–Newton step is taken directly (no interior-point crash, no round); it
-    equals the torch active-set solve, and with tight limits the direct step is refused (a limit would block it)."""
+    """With loose limits the damped Gauss–Newton step is taken directly (status FREE: no interior point, no
+    round); it equals the torch active-set solve, and with tight limits the direct step is refused (a limit
+    would block it)."""
     g = np.random.default_rng(4)
     pred = random_context(random_array("hcdrnn", "all", hp=4, seed=2))
     direct = 0
@@ -145,18 +147,16 @@ def test_free_step_is_the_active_set_solution_when_no_limit_binds():
         A = problem._residual_jacobian(torch.tensor(0.1 * g.standard_normal((batch, 24, n))),
                                        torch.zeros(batch, 24, dtype=torch.bool))
         r = torch.tensor(0.1 * g.standard_normal((batch, A.shape[1])))
-        crashes = []
-        solver._crash = lambda *a, f=solver._crash, seen=crashes: seen.append(1) or f(*a)  # count the crashes
         ref = problem._active_set_step(U, r, A, u_prev, rounds=4 * n)
         new = solver.active_set_step(U.numpy(), r.numpy(), A.numpy(), u_prev.numpy(), 4 * n)
-        del solver._crash
         assert np.abs(new - ref.numpy()).max() <= TOL * (1 + float(U.abs().max())), trial
-        direct += not crashes
+        direct += bool((solver._work[1]["status"] == qp_kernel.FREE).all())
     assert direct > 10
     tight = _NumpySolver.of(NMPCProblem(pred, hp=4, hu=1, solver="gauss_newton", **TIGHT))
-    zero = np.zeros((1, 12))
-    assert tight._blocks(np.full((1, 6), 10.0), zero - 0.6, zero + 0.6, 1e-12)  # +10 N on every leg, rate limit 0.6 N
-    assert not tight._blocks(np.full((1, 6), 0.5), zero - 0.6, zero + 0.6, 1e-12)
+    H, u = np.eye(6)[None], np.full((1, 6), 8.0)
+    for target, expected in [(10.0, qp_kernel.VERIFIED), (0.5, qp_kernel.FREE)]:  # rate limit 0.6 N
+        delta, *_, status = tight._kernel_step(H, np.full((1, 6), -target), u, u)
+        assert status[0] == expected and np.allclose(delta, min(target, 0.6))
 
 
 def _jump_problem(seed: int, hu: int = 4, batch: int = 1):
@@ -174,27 +174,39 @@ def _jump_problem(seed: int, hu: int = 4, batch: int = 1):
     return problem, U, r, A, u_prev
 
 
+def _step_bounds(solver, Uf: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds ``lo ≤ 0 ≤ hi`` (B, 2n) of ``C δ`` at the plan ``Uf (B, n)``, from their definition: the room
+    of ``C U − [u(t−1); 0; 0]`` to ``[±Δu_max; u_min, u_max]``."""
+    at = Uf @ solver.C.T
+    at[:, :6] -= u_prev
+    return np.minimum(solver.lower - at, 0.0), np.maximum(solver.upper - at, 0.0)
+
+
 def _limits_at(solver, U, u_prev, delta) -> np.ndarray:
     """The limits (B, 2n) at their bound at the step ``delta`` (B, n) from ``U``: −1 lower, +1 upper."""
-    c = np.concatenate([delta @ solver.D.T, delta], 1)  # C δ
-    lo, hi = solver._step_bounds(U.flatten(1).numpy(), u_prev.numpy())
+    c = delta @ solver.C.T
+    lo, hi = _step_bounds(solver, U.flatten(1).numpy(), u_prev.numpy())
     return np.where(np.abs(c - lo) <= 1e-9, -1, np.where(np.abs(c - hi) <= 1e-9, 1, 0))
 
 
-def _reference_and_fast_step(problem, U, r, A, u_prev, verify=None):
+def _reference_and_fast_step(problem, U, r, A, u_prev, unverified=False):
     """The torch reference's active-set step and the NumPy one (checked equal to TOL), and whether the NumPy
-    solve fell back to the crash and rounds; ``verify`` replaces the interior point's check."""
+    solve fell back to the crash and rounds; ``unverified``: the kernel's verified rows marked unverified."""
     n = A.shape[-1]
     ref = problem._active_set_step(U, r, A, u_prev, rounds=4 * n)
     solver = _NumpySolver.of(problem)
     crashes = []
     solver._crash = lambda *a, f=solver._crash: crashes.append(1) or f(*a)
-    if verify is not None:
-        solver._verify = verify
+    if unverified:
+        def kernel(*args, f=solver._kernel_step):
+            *out, status = f(*args)
+            return (*out, np.where(status == qp_kernel.VERIFIED, qp_kernel.UNVERIFIED, status))
+
+        solver._kernel_step = kernel
     try:
         new = solver.active_set_step(U.numpy(), r.numpy(), A.numpy(), u_prev.numpy(), 4 * n)
     finally:
-        vars(solver).pop("_crash"), vars(solver).pop("_verify", None)
+        vars(solver).pop("_crash"), vars(solver).pop("_kernel_step", None)
     assert np.abs(new - ref.numpy()).max() <= TOL * (1 + float(U.abs().max()))
     return ref, new, bool(crashes)
 
@@ -220,25 +232,25 @@ def test_verify_accepts_the_constrained_minimiser_and_corrects_a_wrong_set():
     pred = random_context(random_array("mlp", "own", hp=4, seed=1))
     problem = NMPCProblem(pred, hp=4, hu=2, solver="gauss_newton", u_min=6.0, u_max=10.5, du_max=50.0)
     solver, n = _NumpySolver.of(problem), 12
-    U = np.full((1, n), 8.0)
-    lo, hi = solver._step_bounds(U, np.full((1, 6), 8.0))
-    t = np.linspace(-4.0, 4.0, n)[None]  # steps to −4 … +4 N: the box (−2, +2.5 N about 8 N) clips the ends
-    H = np.eye(n)[None]
-    qp = _QP(lo, hi, -t, H, None, None, 0.0, *_tolerances(np.dtype(np.float64)))
-    space = solver._range_space(qp, t)
+    lo, hi = (b[0] for b in _step_bounds(solver, np.full((1, n), 8.0), np.full((1, 6), 8.0)))
+    t = np.linspace(-4.0, 4.0, n)  # steps to −4 … +4 N: the box (−2, +2.5 N about 8 N) clips the ends
     clip = np.clip(t, -2.0, 2.5)
-    right = np.zeros((1, 2 * n), dtype=np.int64)
-    right[0, n:] = np.where(t[0] < -2.0, -1, np.where(t[0] > 2.5, 1, 0))
-    delta, ok, state = solver._verify(qp, space, right)
-    assert ok.all() and np.abs(delta - clip).max() <= 1e-12 and np.array_equal(state, right)
+    right = np.zeros(2 * n, dtype=np.int64)
+    right[n:] = np.where(t < -2.0, -1, np.where(t > 2.5, 1, 0))
+
+    def check(state):
+        return qp_kernel.check_set(np.eye(n), -t, lo, hi, state, solver._use2, *_tolerances(np.dtype(np.float64)))
+
+    delta, ok, state = check(right)
+    assert ok and np.abs(delta - clip).max() <= 1e-12 and np.array_equal(state, right)
     missing = right.copy()
-    missing[0, n] = 0  # the lowest sample's lower bound left out: its step −4 N violates it
-    delta, ok, state = solver._verify(qp, space, missing)
-    assert not ok.any() and np.array_equal(state, right)
+    missing[n] = 0  # the lowest sample's lower bound left out: its step −4 N violates it
+    delta, ok, state = check(missing)
+    assert not ok and np.array_equal(state, right)
     extra = right.copy()
-    extra[0, n + 6] = 1  # a sample whose step (0.36 N) is well inside held at its upper bound: it pulls down
-    delta, ok, state = solver._verify(qp, space, extra)
-    assert not ok.any() and np.array_equal(state, right)
+    extra[n + 6] = 1  # a sample whose step (0.36 N) is well inside held at its upper bound: it pulls down
+    delta, ok, state = check(extra)
+    assert not ok and np.array_equal(state, right)
 
 
 def test_interior_point_warm_start_gives_the_same_step_and_reset_clears_it():
@@ -248,17 +260,9 @@ def test_interior_point_warm_start_gives_the_same_step_and_reset_clears_it():
     problem, U, r, A, u_prev = _jump_problem(1)
     solver, n = _NumpySolver.of(problem), A.shape[-1]
     args = (U.numpy(), r.numpy(), A.numpy(), u_prev.numpy(), 4 * n)
-    steps = []
-    inverse = np.linalg.inv
-    for _ in range(2):
-        calls = []
-        np.linalg.inv = lambda a, calls=calls: calls.append(1) or inverse(a)
-        try:
-            steps.append((solver.active_set_step(*args), len(calls)))
-        finally:
-            np.linalg.inv = inverse
+    steps = [(solver.active_set_step(*args), int(solver.newton_steps[0])) for _ in range(2)]
     (cold, cold_calls), (warm, warm_calls) = steps
-    assert warm_calls < cold_calls
+    assert 0 < warm_calls < cold_calls
     assert np.abs(warm - cold).max() <= 1e-12 * (1 + float(U.abs().max()))
     assert solver.warm_start is not None
     NMPCController(problem)  # (its reset)
@@ -267,15 +271,10 @@ def test_interior_point_warm_start_gives_the_same_step_and_reset_clears_it():
 
 def test_rounds_reach_the_minimiser_where_the_check_fails():
     """Where the check confirms no set (degenerate limits), the reference's rounds from the interior point's
-    set reach the minimiser: forced here by a check that never passes."""
+    set reach the minimiser: forced here by marking every verified row unverified."""
     for seed, batch in [(0, 1), (2, 3)]:
         problem, U, r, A, u_prev = _jump_problem(seed, batch=batch)
-        check = _NumpySolver.of(problem)._verify
-
-        def failing(qp, space, state, check=check, batch=batch):
-            return check(qp, space, state)[0], np.zeros(batch, dtype=bool), state
-
-        assert _reference_and_fast_step(problem, U, r, A, u_prev, verify=failing)[2]  # (equal: checked there)
+        assert _reference_and_fast_step(problem, U, r, A, u_prev, unverified=True)[2]  # (equal: checked there)
 
 
 @pytest.mark.parametrize("du_max", [0.3, 50.0])  # the rate limits bind, or only the box does

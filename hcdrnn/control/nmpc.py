@@ -75,6 +75,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from hcdrnn.control import qp_kernel
 from hcdrnn.control.base import Measurement, ReferenceWindow, StepInfo
 from hcdrnn.control.predictors import Predictor
 from hcdrnn.errors import ConfigError, SimulationError, WorkspaceError
@@ -685,6 +686,8 @@ def _tolerances(dtype: np.dtype) -> tuple[float, float]:
 
 
 WARM_FLOOR = 0.03  # a warm start's slacks and multipliers at least this share of their scale
+IPM_ITERATIONS = 40  # the interior point's Newton steps at most
+IPM_CORRECTIONS = 2  # primal–dual updates of a named set that fails its check, at most
 
 
 class _QP(NamedTuple):
@@ -712,15 +715,16 @@ class _NumpySolver:
 
     * where no limit blocks the free step ``−H⁻¹g₀`` (the usual case on smooth paths), that step is the
       answer, taken without any round;
-    * else an interior-point solve of the same model names the limits active at its minimiser
-      (:meth:`_interior_point`, Mehrotra's method: 6–20 Newton steps of one ``n × n`` inverse each on the
-      step path, started from the previous solve's slacks and multipliers where there was one), and a
-      range-space check confirms that set (:meth:`_verify`: the set's minimiser, with one step of iterative
-      refinement, meets every other limit and every multiplier is rightly signed, the KKT conditions). Where
-      the check fails (degenerate limits; none of the 103 such steps of the step path), the primal
-      active-set rounds of the reference start from the named set (:meth:`_crash`) instead of ``δ = 0``,
-      where the reference adds one limit per round (up to 2·H_u·6 of them at a raw step of the reference),
-      and end, as the reference's, at the exact constrained minimiser;
+    * else an interior-point solve of the same model names the limits active at its minimiser (Mehrotra's
+      method: 6–20 Newton steps on the step path, started from the previous solve's slacks and multipliers
+      where there was one), and a range-space check confirms that set (the set's minimiser, with one step of
+      iterative refinement, meets every other limit and every multiplier is rightly signed: the KKT
+      conditions). These three, with the step's bounds, are one compiled call per Gauss–Newton iteration
+      (:func:`qp_kernel.box_rate_step`, numba: no NumPy dispatch, no allocation). Where the check fails
+      (degenerate limits; none of the 103 such steps of the step path), the primal active-set rounds of the
+      reference start from the named set (:meth:`_crash`) instead of ``δ = 0``, where the reference adds one
+      limit per round (up to 2·H_u·6 of them at a raw step of the reference), and end, as the reference's, at
+      the exact constrained minimiser;
     * each round's least squares is on ``R₀`` (``A = Q₀R₀`` once per iteration; ``H_u·6`` rows instead of
       ``A``'s), by QR (the reference: ``torch.linalg.lstsq``), and a working set's system on its rows only.
 
@@ -754,10 +758,22 @@ class _NumpySolver:
         self.cols = np.tile(b["free"].numpy(), problem.hu).astype(self.dtype)  # free columns of A
         self.eye = np.eye(n, dtype=self.dtype)
         self.CCt = k["CCt"].numpy()
-        live = np.tile(self.use, 2) & np.isfinite(np.concatenate([self.lower, self.upper]))  # limits that can bind
-        G = np.concatenate([self.C, -self.C])[live]
-        self._inequalities = (G, np.ascontiguousarray(G.T), live)  # the interior-point method's G δ − h ≥ 0
-        self.warm_start: np.ndarray | None = None  # the last interior-point solve's (s, z), (B, 2k)
+        live = np.flatnonzero(np.tile(self.use, 2) & np.isfinite(np.concatenate([self.lower, self.upper])))
+        # the interior point's G δ − h ≥ 0: the limits that can bind, C's row and +1 (lower) or −1 (upper)
+        self._rows, self._sign = live % (2 * n), np.where(live < 2 * n, 1.0, -1.0).astype(self.dtype)
+        self._use2 = np.ascontiguousarray(np.tile(self.use, 2))  # (2n,) the rows of optimised legs
+        self._work = None  # the kernel's buffers: (key, outputs, scratch)
+        self.warm_start: np.ndarray | None = None  # the rows whose last solve left a warm start (B,), or None
+        self.newton_steps: np.ndarray | None = None  # the interior point's Newton steps per row, last solve
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """One kernel call on a trivial model (``H = I``, ``g₀ = 0``): numba loads the compiled kernel here (or,
+        once per install, compiles it), at construction, so that the first solve runs at speed."""
+        n = self.problem.hu * 6
+        self._kernel_step(np.eye(n, dtype=self.dtype)[None], np.zeros((1, n), dtype=self.dtype),
+                          np.zeros((1, n), dtype=self.dtype), np.zeros((1, 6), dtype=self.dtype))
+        self.warm_start = self.newton_steps = None
 
     @staticmethod
     def of(problem: NMPCProblem) -> "_NumpySolver":
@@ -898,29 +914,51 @@ class _NumpySolver:
 
     def active_set_step(self, U, r, A, u_prev, rounds):
         """:meth:`NMPCProblem._active_set_step`'s minimiser: the free step where no limit blocks it, else the
-        working set that the interior-point method names, verified, or the rounds from there (class doc)."""
+        working set that the interior-point method names, verified (both in :mod:`qp_kernel`), or the rounds
+        from there (class doc)."""
         p = self.problem
         batch, n = A.shape[0], A.shape[-1]
-        Uf = U.reshape(batch, n)
-        lo, hi = self._step_bounds(Uf, u_prev)
-        rel, release_tol = _tolerances(A.dtype)
         At = A.transpose(0, 2, 1)
         g0 = (At @ r[..., None])[..., 0]
         H = At @ A + p.damping * self.eye
-        free = -np.linalg.solve(H, g0[..., None])[..., 0]  # the model's minimiser with no limit
-        if not self._blocks(free, lo, hi, rel):  # feasible: the constrained minimiser too
-            self.warm_start = None
-            return self.project(U + free.reshape(U.shape), u_prev) - U
-        qp = _QP(lo, hi, g0, H, None, None, math.sqrt(p.damping), rel, release_tol)
-        delta, found = self._interior_point(qp, free)
-        if delta is None:  # no set verified (degenerate limits): the reference's rounds, from the one found
+        Uf = U.reshape(batch, n)
+        delta, lo, hi, found, status = self._kernel_step(H, g0, Uf, u_prev)
+        if _some(status == qp_kernel.SINGULAR):
+            raise np.linalg.LinAlgError("the Gauss-Newton model is not positive definite")
+        if _some(status == qp_kernel.UNVERIFIED):  # no set verified (degenerate limits): the reference's rounds
             # ‖r + A δ‖² = ‖Q₀ᵀr + R₀ δ‖² + const (A = Q₀R₀): each round's least squares on R₀ (n rows), not A
+            rel, release_tol = _tolerances(A.dtype)
             Q0, R0 = np.linalg.qr(A)
-            qp = qp._replace(R0=R0, b0=(Q0.transpose(0, 2, 1) @ r[..., None])[..., 0])
+            qp = _QP(lo, hi, g0, H, R0, (Q0.transpose(0, 2, 1) @ r[..., None])[..., 0], math.sqrt(p.damping), rel,
+                     release_tol)
             tol = rel * (1.0 + np.maximum(np.abs(Uf).max(1), np.abs(u_prev).max(1))[:, None])  # activity, N
             state, delta, c = self._crash(qp, found, tol)
             delta = self._rounds(qp, state, delta, c, rounds)
         return self.project(U + delta.reshape(U.shape), u_prev) - U
+
+    def _kernel_step(self, H, g0, Uf, u_prev):
+        """:func:`qp_kernel.box_rate_step` on this solver's limits, its scratch and warm start kept per batch
+        size and dtype: ``(δ, lo, hi, the named set, status)`` (the kernel's buffers, valid until the next call)."""
+        batch, n = g0.shape
+        key = (batch, n, H.dtype)
+        if self._work is None or self._work[0] != key:
+            k = self._rows.size
+            out = {"warm": np.zeros((batch, 2 * k), dtype=H.dtype), "warm_ok": np.zeros(batch, dtype=bool),
+                   "delta": np.zeros((batch, n), dtype=H.dtype), "lo": np.zeros((batch, 2 * n), dtype=H.dtype),
+                   "hi": np.zeros((batch, 2 * n), dtype=H.dtype), "found": np.zeros((batch, 2 * n), dtype=np.int64),
+                   "status": np.zeros(batch, dtype=np.int64), "steps": np.zeros(batch, dtype=np.int64)}
+            self._work = (key, out, qp_kernel.workspace(batch, n, k, H.dtype))
+        _, out, scratch = self._work
+        if self.warm_start is None:
+            out["warm_ok"][:] = False
+        rel, release_tol = _tolerances(H.dtype)
+        c = np.ascontiguousarray
+        qp_kernel.box_rate_step(c(H), c(g0), c(Uf, dtype=H.dtype), c(u_prev, dtype=H.dtype), self.lower, self.upper,
+                                self._use2, self._rows, self._sign, rel, release_tol, WARM_FLOOR, IPM_ITERATIONS,
+                                IPM_CORRECTIONS, **out, **scratch)
+        self.warm_start = out["warm_ok"] if _some(out["warm_ok"]) else None
+        self.newton_steps = out["steps"]
+        return out["delta"], out["lo"], out["hi"], out["found"], out["status"]
 
     def _rounds(self, qp: "_QP", state, delta, c, rounds):
         """The primal active-set method (:meth:`NMPCProblem._active_set_step`, at most ``rounds`` rounds) from the
@@ -994,175 +1032,12 @@ class _NumpySolver:
         rhs = -(Q1[:, :n].transpose(0, 2, 1) @ b[..., None])
         return np.linalg.solve(R1, rhs)[..., 0]
 
-    def _range_space(self, qp: "_QP", free: np.ndarray) -> tuple[np.ndarray, ...]:
-        """What the minimiser on any working set needs (:meth:`_verify`): ``H⁻¹``, ``F = C H⁻¹`` (B, 2n, n),
-        ``M = F Cᵀ`` (B, 2n, 2n), the free step ``−H⁻¹g₀`` and ``C`` times it."""
-        Hi = np.linalg.inv(qp.H)
-        F = self.C @ Hi  # (H symmetric: F = (H⁻¹Cᵀ)ᵀ)
-        return Hi, F, F @ self.C.T, free, free @ self.C.T
-
-    def _verify(self, qp: "_QP", space: tuple[np.ndarray, ...], state: np.ndarray):
-        """Whether the working set ``state`` (B, 2n; independent) is the one active at the constrained minimiser.
-
-        Its minimiser by the range-space equations: ``δ = δ_free − F_Wᵀλ`` with ``M_WW λ = C_W δ_free − b_W``
-        (``b_W`` the working limits' bounds; ``M_WW`` positive definite for independent rows), where
-        ``∇ = −C_Wᵀλ``, and one step of iterative refinement on that KKT system (``M`` squares the condition of
-        ``A``, which the reference's least squares sees). The set is right where that step meets every other
-        limit (to the blocking tolerance) and every multiplier is rightly signed (``state·λ ≥ 0``, to the
-        release tolerance of the rounds): the KKT conditions, so ``δ`` is the unique minimiser. Returns
-        ``(δ, ok (B,), corrected set)``: the set without its wrongly signed limits and with the violated ones,
-        one primal–dual active-set update."""
-        Hi, F, M, free, Cf = space
-        batch = state.shape[0]
-        work = state != 0
-        size = int(work.sum(1).max())
-        lam = np.zeros_like(qp.lo)
-        bound = np.where(state < 0, qp.lo, qp.hi)
-        if size == 0:
-            delta = free
-        else:
-            rows = np.arange(batch)[:, None]
-            order = np.argsort(~work, axis=1, kind="stable")[:, :size]  # (B, w): the working rows first
-            Mw, Fw, Cw = M[rows[..., None], order[:, :, None], order[:, None, :]], F[rows, order], self.C[order]
-            rhs, bw = (Cf - bound)[rows, order], bound[rows, order]
-            valid = work[rows, order]
-            if not _every(valid):  # pad the smaller sets of the batch with decoupled unit rows
-                vf = valid.astype(Mw.dtype)
-                Mw *= vf[:, :, None] * vf[:, None, :]
-                Mw[:, np.arange(size), np.arange(size)] += 1.0 - vf
-                rhs, bw, Fw, Cw = rhs * vf, bw * vf, Fw * vf[..., None], Cw * vf[..., None]
-            Mi = np.linalg.inv(Mw)
-            lw = (Mi @ rhs[..., None])[..., 0]
-            delta = free - (lw[:, None, :] @ Fw)[:, 0]
-            # refinement: the residuals of H δ + C_Wᵀλ = −g₀ and C_W δ = b_W, and the correction they call for
-            r1 = qp.g0 + (delta[:, None, :] @ qp.H)[:, 0] + (lw[:, None, :] @ Cw)[:, 0]
-            r2 = (Cw @ delta[..., None])[..., 0] - bw
-            dl = (Mi @ (r2 - (Fw @ r1[..., None])[..., 0])[..., None])[..., 0]
-            delta = delta - (r1[:, None, :] @ Hi)[:, 0] - (dl[:, None, :] @ Fw)[:, 0]
-            lam[rows, order] = lw + dl
-        c = delta @ self.C.T
-        eps = qp.rel * (1.0 + np.abs(delta).max(1, keepdims=True))
-        over, under = c > qp.hi + eps, c < qp.lo - eps
-        violated = (over | under) & ~work & self.use
-        grad = qp.g0 + (delta[:, None, :] @ qp.H)[:, 0]
-        wrong = state * lam < -qp.release_tol * (1.0 + np.abs(grad).max(1, keepdims=True))
-        ok = ~(violated | wrong).any(1)
-        if _every(ok):
-            return delta, ok, state
-        corrected = np.where(violated, np.where(under, -1, 1), np.where(wrong, 0, state))
-        return delta, ok, self._independent(corrected)
-
-    def _interior_point(self, qp: "_QP", free: np.ndarray, iterations: int = 40, corrections: int = 2):
-        """The constrained minimiser of the model ``½δᵀHδ + g₀ᵀδ`` over ``lo ≤ C δ ≤ hi``, by a primal–dual
-        interior-point method that names the active limits and the range-space check that confirms them.
-
-        Mehrotra's predictor–corrector on ``G δ − h = s ≥ 0`` (the finite bounds of the optimised legs:
-        ``C δ − lo``, then ``hi − C δ``) with multipliers ``z ≥ 0``, from ``δ = 0``. Cold, it starts from the
-        slacks and multipliers of the affine step from ``s = z = 1``, shifted positive and balanced (the start
-        of Gertz and Wright's OOQP). Warm (:attr:`warm_start`, the last solve's ``(s, z)`` where it had the
-        same size: consecutive steps of a saturated loop share most active limits), the slacks are the room at
-        ``δ = 0`` and the multipliers the last ones, each floored at ``WARM_FLOOR`` of its scale: 7.6 Newton
-        steps on average on the step path instead of 10.7, and at most 17 instead of 20. It steps 0.99 of the
-        way to the boundary and scales the residuals by ``1 − α`` after each step (the Newton equations are
-        linear), until the duality gap is below ``1e−8`` of the model's scale and the bounds are met to
-        ``1e−9`` (or after ``iterations``). A limit counts as active where its multiplier exceeds its slack;
-        that set is checked (:meth:`_verify`), then, where it fails, up to ``corrections`` primal–dual updates
-        of it. Returns ``(δ, None)`` where every row's set passed, else ``(None, the named set)`` (B, 2n; −1
-        at a lower bound, +1 at an upper one) for the rounds."""
-        G, Gt, live = self._inequalities
-        h = np.concatenate([qp.lo, -qp.hi], 1)[:, live]
-        batch, k = h.shape
-        space = self._range_space(qp, free)
-        v = np.ones((batch, 2 * k), dtype=h.dtype)  # s, then z
-        d, ratio = np.empty_like(v), np.empty_like(v)  # (ds, dz), the step lengths to the boundary
-        s, z, ds, dz = v[:, :k], v[:, k:], d[:, :k], d[:, k:]
-        gap_tol = 1e-8 * (1.0 + np.abs(qp.g0).max(1) * (1.0 + np.abs(h).max(1)))
-        bound_tol = 1e-9 * (1.0 + np.abs(h).max(1, keepdims=True))
-        warm, first = self.warm_start, 0
-        if warm is not None and warm.shape == v.shape:  # the last solve's slacks and multipliers, floored
-            np.maximum(-h, WARM_FLOOR * (1.0 + np.abs(h).max(1, keepdims=True)), out=s)  # (−h: the room at δ = 0)
-            np.maximum(warm[:, k:], WARM_FLOOR * warm[:, k:].max(1, keepdims=True), out=z)
-            first = 1
-        rd, rp = qp.g0 - z @ G, -s - h  # the dual and primal residuals at δ = 0
-
-        def state_of(mask):  # the named set in the (B, 2n) convention
-            active = np.zeros((batch, live.size), dtype=np.int64)
-            active[:, live] = mask
-            return self._independent(active[:, live.size // 2 :] - active[:, : live.size // 2])
-
-        def direction(base):  # the Newton step d = (ds, dz) where (S Z e − target)/s + W rp = base, W = Z S⁻¹
-            Gdx = ((-rd - base @ G)[:, None, :] @ K)[:, 0] @ Gt  # G dx
-            np.add(Gdx, rp, out=ds)
-            np.multiply(w, Gdx, out=dz)
-            np.add(dz, base, out=dz)
-            np.negative(dz, out=dz)
-
-        def length():  # the longest step (≤ 1) along d keeping s, z ≥ 0, (B, 1)
-            ratio.fill(1.0)
-            np.divide(v, -d, out=ratio, where=d < 0)
-            return ratio.min(1, keepdims=True)
-
-        for it in range(first, iterations):
-            gap = np.einsum("bi,bi->b", s, z)
-            if it and _every(gap <= gap_tol) and _every(np.abs(rp) <= bound_tol):
-                break
-            w = z / s
-            K = np.linalg.inv(qp.H + (Gt * w[:, None, :]) @ G)
-            base = z + w * rp  # the affine predictor: target 0
-            direction(base)
-            if it == 0:  # the start: the affine step's slacks and multipliers, shifted positive and balanced
-                v += d
-                s += np.maximum(-1.5 * s.min(1, keepdims=True), 0.0)
-                z += np.maximum(-1.5 * z.min(1, keepdims=True), 0.0)
-                sz = np.einsum("bi,bi->b", s, z)[:, None]
-                s, z = s + 0.5 * sz / z.sum(1, keepdims=True), z + 0.5 * sz / s.sum(1, keepdims=True)
-                v = np.concatenate([s, z], 1)
-                s, z = v[:, :k], v[:, k:]
-                rd, rp = qp.g0 - z @ G, -s - h
-                continue
-            a = length()
-            step = v + a * d
-            sigma_mu = (np.einsum("bi,bi->b", step[:, :k], step[:, k:]) / np.maximum(gap, 1e-300)) ** 3 * gap / k
-            direction(base + (ds * dz - sigma_mu[:, None]) / s)  # the centred corrector
-            a = 0.99 * length()
-            v += a * d
-            shrink = 1.0 - a
-            rd, rp = rd * shrink, rp * shrink
-        self.warm_start = v
-        state = found = state_of(z > s)
-        out, solved = np.zeros_like(qp.g0), np.zeros(batch, dtype=bool)
-        for _ in range(1 + corrections):  # the rows whose set passes are solved
-            delta, ok, state = self._verify(qp, space, state)
-            out = np.where((ok & ~solved)[:, None], delta, out)
-            solved |= ok
-            if _every(solved):
-                return out, None
-        return None, found
-
-    def _step_bounds(self, Uf: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Bounds ``lo ≤ 0 ≤ hi`` (B, 2n) of ``C δ`` at the plan ``Uf (B, n)``: the rates' room about
-        ``D U − [u(t−1); 0]``, then the box's about ``U``."""
-        n = Uf.shape[1]
-        at = np.empty((Uf.shape[0], 2 * n), dtype=Uf.dtype)  # C U − [u(t−1); 0; 0]
-        at[:, :n] = Uf
-        at[:, 6:n] -= Uf[:, :-6]
-        at[:, :6] -= u_prev
-        at[:, n:] = Uf
-        return np.minimum(self.lower - at, 0.0), np.maximum(self.upper - at, 0.0)
-
     @staticmethod
     def _independent(state: np.ndarray) -> np.ndarray:
-        """``state`` (B, 2n) without the working rows that would make it linearly dependent: on a leg, working
-        rows form a graph on ``ground, 0 … H_u−1`` (rate row ``j`` joins ``j−1`` and ``j``, box row ``j`` the
-        ground and ``j``); a box row is dropped where rate and box rows already tie its sample to the ground."""
-        n = state.shape[1] // 2
-        state = state.copy()
-        grounded = np.ones((state.shape[0], 6), dtype=bool)
-        for j in range(n // 6):
-            rate, box = slice(6 * j, 6 * j + 6), slice(n + 6 * j, n + 6 * j + 6)
-            grounded = grounded & (state[:, rate] != 0)
-            state[:, box] = np.where(grounded, 0, state[:, box])
-            grounded = grounded | (state[:, box] != 0)
+        """``state`` (B, 2n) without the working rows that would make it linearly dependent
+        (:func:`qp_kernel.independent`, row by row)."""
+        state = np.array(state, dtype=np.int64)
+        qp_kernel.independent_rows(state)
         return state
 
     def _working_set(self, work: np.ndarray, target: np.ndarray):
@@ -1191,14 +1066,6 @@ class _NumpySolver:
             return out
 
         return multipliers, P, dp
-
-    def _blocks(self, delta, lo, hi, rel) -> bool:
-        """Whether a limit blocks the step ``delta`` (B, n) from ``δ = 0`` in some batch row: ``C δ`` beyond
-        ``[lo, hi]`` on an optimised leg, by more than the blocking tolerance."""
-        q = delta @ self.C.T
-        eps = rel * (1.0 + np.abs(delta).max(1, keepdims=True))
-        beyond = (q < lo) | (q > hi)  # (lo ≤ 0 ≤ hi: the room towards q's side is less than |q|)
-        return _some(beyond & (np.abs(q) > eps) & self.use)
 
     def gauss_newton(self, U, R, u_prev):
         p = self.problem
