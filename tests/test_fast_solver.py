@@ -131,6 +131,28 @@ def test_numpy_active_set_step_equals_torch():
         assert np.abs(new - ref.numpy()).max() <= TOL * (1 + float(U.abs().max())), trial
 
 
+@pytest.mark.parametrize("limits", [dict(u_min=-np.inf, u_max=np.inf, du_max=0.6),
+                                    dict(u_min=6.0, u_max=np.inf, du_max=0.6),
+                                    dict(u_min=6.0, u_max=10.5, du_max=np.inf)])
+def test_numpy_active_set_step_equals_torch_with_infinite_limits(limits):
+    """Infinite box or rate limits are no inequality of the interior point, nor a bound of the check: the
+    active-set solve still equals the torch reference's."""
+    g = np.random.default_rng(5)
+    pred = random_context(random_array("mlp", "own", hp=4, seed=1))
+    for trial in range(14):
+        hu, batch = int(g.integers(1, 5)), int(g.integers(1, 4))
+        problem = NMPCProblem(pred, hp=4, hu=hu, solver="gauss_newton", **limits)
+        n = 6 * hu
+        u_prev = problem.clip_previous(torch.tensor(8.0 + 2 * g.standard_normal((batch, 6))))
+        U = problem.project(torch.tensor(8.0 + 2 * g.standard_normal((batch, hu, 6))), u_prev)
+        jac = torch.tensor(10.0 ** g.uniform(-4, -1) * g.standard_normal((batch, 24, n)))
+        A = problem._residual_jacobian(jac, torch.zeros(batch, 24, dtype=torch.bool))
+        r = torch.tensor(10.0 ** g.uniform(0, 3) * g.standard_normal((batch, A.shape[1])))
+        ref = problem._active_set_step(U, r, A, u_prev, rounds=4 * n)
+        new = _NumpySolver.of(problem).active_set_step(U.numpy(), r.numpy(), A.numpy(), u_prev.numpy(), 4 * n)
+        assert np.abs(new - ref.numpy()).max() <= TOL * (1 + float(U.abs().max())), trial
+
+
 def test_free_step_is_the_active_set_solution_when_no_limit_binds():
     """With loose limits the damped Gauss–Newton step is taken directly (status FREE: no interior point, no
     round); it equals the torch active-set solve, and with tight limits the direct step is refused (a limit

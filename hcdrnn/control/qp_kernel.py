@@ -27,7 +27,15 @@ import numpy as np
 from numba import njit
 
 FREE, VERIFIED, UNVERIFIED, SINGULAR = 0, 1, 2, 3  # a row's status: how its step was found
-_jit = njit(cache=True, nogil=True, error_model="numpy")
+
+
+def _jit(function):
+    """``njit`` with an on-disk cache (compiled once per install) where numba finds a writable place for one,
+    else compiled once per process."""
+    try:
+        return njit(cache=True, nogil=True, error_model="numpy")(function)
+    except RuntimeError:  # numba: "no locator available" (a read-only install without a user cache)
+        return njit(nogil=True, error_model="numpy")(function)
 
 
 @_jit
