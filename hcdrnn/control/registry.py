@@ -215,7 +215,7 @@ class ControllerSpec:
     ``(H_p, H_u)``; ``prehistory``: its predictor starts from a pre-history when given one;
     ``uses_rate``: it reads the measured pose rate; ``feedforward``: it reads the reference's rate
     and acceleration; ``cost``: its expected solve time per step relative to the others (ms per step
-    for the four experiments batched, measured on one core of a loaded machine), to balance workers.
+    for the four experiments batched, as ``make demo`` measures it), to balance workers.
     """
 
     name: str
@@ -316,37 +316,37 @@ def _learned(name: str, label: str, model: str, cost: float, description: str, s
                                        description=description))
 
 
-# Costs: mean solve ms per step over 0.3 s of the four experiments batched (the shipped control zoo,
-# one core, load about 7 on 2 cores; the literal array, not shipped, as the HCDRNN's), rounded.
-_learned("hcdrnn_nmpc", "HCDRNN-NMPC", "hcdrnn", 50.0, "Gauss–Newton NMPC on the HCDRNN array")
-_learned("drnn_nmpc", "DRNN-NMPC", "drnn", 30.0, "Gauss–Newton NMPC on the DRNN array")
-_learned("mlp_nmpc", "MLP-NMPC", "mlp", 200.0, "Gauss–Newton NMPC on the MLP array")
-_learned("gru_nmpc", "GRU-NMPC", "gru", 360.0, "Gauss–Newton NMPC on the GRU array")
-_learned("hcdrnn_paper_nmpc", "HCDRNN-NMPC (literal model)", "hcdrnn_paper", 50.0,
+# Costs: the mean step ms of the four experiments batched in `make demo` (its closed_loop_metrics.md,
+# "solve mean"; two workers on 2 cores, 2026-12-21; the literal array, not shipped, as the HCDRNN's), rounded.
+_learned("hcdrnn_nmpc", "HCDRNN-NMPC", "hcdrnn", 1.7, "Gauss–Newton NMPC on the HCDRNN array")
+_learned("drnn_nmpc", "DRNN-NMPC", "drnn", 1.7, "Gauss–Newton NMPC on the DRNN array")
+_learned("mlp_nmpc", "MLP-NMPC", "mlp", 3.1, "Gauss–Newton NMPC on the MLP array")
+_learned("gru_nmpc", "GRU-NMPC", "gru", 4.9, "Gauss–Newton NMPC on the GRU array")
+_learned("hcdrnn_paper_nmpc", "HCDRNN-NMPC (literal model)", "hcdrnn_paper", 1.7,
          "Gauss–Newton NMPC on the literal HCDRNN array (absolute target, no skip)")
-_learned("hcdrnn_nmpc_paper_solver", "HCDRNN-NMPC (paper solver)", "hcdrnn", 10.0,
+_learned("hcdrnn_nmpc_paper_solver", "HCDRNN-NMPC (paper solver)", "hcdrnn", 1.5,
          "the paper's gradient step, eq. (19), on the HCDRNN array", solver="paper")
 register_controller(ControllerSpec(
     "arx_mpc", "Linear MPC (ARX)", _nmpc(lambda res, hp: LinearPredictor(res.arx.A, res.arx.B, res.arx.c, hp=hp)),
-    needs_dataset=True, nmpc=True, horizons=LEARNED_HORIZONS, prehistory=True, cost=40.0,
+    needs_dataset=True, nmpc=True, horizons=LEARNED_HORIZONS, prehistory=True, cost=1.1,
     description="linear MPC on a least-squares ARX model of the training split"))
 register_controller(ControllerSpec(
     "fuzzy_nmpc", "Fuzzy NMPC (TS)",
     _nmpc(lambda res, hp: HistoryModelPredictor(res.fuzzy, hp=hp, n_u=res.fuzzy.config.n_u,
                                                 n_y=res.fuzzy.config.n_y)),
-    needs_dataset=True, nmpc=True, horizons=LEARNED_HORIZONS, prehistory=True, cost=100.0,
+    needs_dataset=True, nmpc=True, horizons=LEARNED_HORIZONS, prehistory=True, cost=2.0,
     description="NMPC on a Takagi–Sugeno fuzzy model of the training split"))
 register_controller(ControllerSpec(
     "oracle_nmpc", "Oracle NMPC (true plant)",
     _nmpc(lambda res, hp: PlantPredictor(res.plant, res.dt, substeps=ORACLE_SUBSTEPS, hp=hp)),
-    nmpc=True, horizons=ORACLE_HORIZONS, uses_rate=True, cost=2000.0,
+    nmpc=True, horizons=ORACLE_HORIZONS, uses_rate=True, cost=70.0,
     description="NMPC on the true plant (the best any learned model can do)"))
 register_controller(ControllerSpec(
     "pid", "PID", _feedback(lambda res: PIDController(res.plant, dt=res.dt)), uses_rate=True, feedforward=True,
-    cost=14.0, description="one PID per leg on the leg-length error, around the static forces"))
+    cost=2.5, description="one PID per leg on the leg-length error, around the static forces"))
 register_controller(ControllerSpec(
     "sliding_mode", "Sliding mode", _feedback(lambda res: SlidingModeController(res.plant)), uses_rate=True,
-    feedforward=True, cost=6.0, description="task-space sliding mode with a boundary layer"))
+    feedforward=True, cost=1.4, description="task-space sliding mode with a boundary layer"))
 register_controller(ControllerSpec(
     "computed_torque", "Computed torque (model-based)", _feedback(lambda res: ComputedTorqueController(res.plant)),
-    uses_rate=True, feedforward=True, cost=8.0, description="inverse dynamics of the nominal plant with a PD loop"))
+    uses_rate=True, feedforward=True, cost=0.8, description="inverse dynamics of the nominal plant with a PD loop"))
