@@ -247,6 +247,19 @@ def test_interior_point_finds_the_active_set_of_a_many_limit_step(seed, batch):
                           solver._independent(at))
 
 
+def test_each_batch_row_takes_its_own_route():
+    """A batch of a row whose free step no limit blocks (no residual: the step is zero) and one where most
+    limits bind: the first takes the free step, the second the interior point's checked set, both equal to
+    the torch reference's rows; only the second leaves a warm start."""
+    problem, U, r, A, u_prev = _jump_problem(1, batch=2)
+    r[0] = 0.0
+    solver = _NumpySolver.of(problem)
+    ref, new, crashes = _reference_and_fast_step(problem, U, r, A, u_prev)
+    assert not crashes and np.abs(new[0]).max() == 0.0 and np.abs(new[1]).max() > 0.1
+    assert solver._work[1]["status"].tolist() == [qp_kernel.FREE, qp_kernel.VERIFIED]
+    assert solver.warm_start.tolist() == [False, True] and solver.newton_steps[0] == 0 < solver.newton_steps[1]
+
+
 def test_verify_accepts_the_constrained_minimiser_and_corrects_a_wrong_set():
     """Known answer: with H = I, g₀ = −t and rate limits too loose to bind, the minimiser is the box clip of t.
     The check confirms the box rows that clip, and names what is wrong with a set that lacks one (violated:
