@@ -14,6 +14,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	# torch is pinned to the CPU wheel (torch==2.13.0) in pyproject.toml.
 	$(BIN)/python -m pip install --quiet -e '.[test,bench,ray]'
+	@echo "compiling the NMPC's QP kernel (numba; once per install, cached)"
+	$(BIN)/python -c "from hcdrnn.control import qp_kernel; qp_kernel.warm_up()"
 	touch $(STAMP)
 
 setup: $(STAMP)

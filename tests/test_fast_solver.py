@@ -260,6 +260,19 @@ def test_each_batch_row_takes_its_own_route():
     assert solver.warm_start.tolist() == [False, True] and solver.newton_steps[0] == 0 < solver.newton_steps[1]
 
 
+def test_solves_use_the_kernel_that_construction_compiled():
+    """The solver's construction compiles (or loads) the kernel with the argument types its solves pass, at
+    B = 1 and B > 1, free and saturated rows: no solve compiles another one mid-loop."""
+    qp_kernel.warm_up(np.float64)
+    compiled = set(qp_kernel.box_rate_step.signatures)
+    for batch in (1, 3):
+        problem, U, r, A, u_prev = _jump_problem(0, batch=batch)
+        _reference_and_fast_step(problem, U, r, A, u_prev)
+        r[:] = 0.0
+        _reference_and_fast_step(problem, U, r, A, u_prev)
+    assert set(qp_kernel.box_rate_step.signatures) == compiled
+
+
 def test_verify_accepts_the_constrained_minimiser_and_corrects_a_wrong_set():
     """Known answer: with H = I, g₀ = −t and rate limits too loose to bind, the minimiser is the box clip of t.
     The check confirms the box rows that clip, and names what is wrong with a set that lacks one (violated:

@@ -765,15 +765,7 @@ class _NumpySolver:
         self._work = None  # the kernel's buffers: (key, outputs, scratch)
         self.warm_start: np.ndarray | None = None  # the rows whose last solve left a warm start (B,), or None
         self.newton_steps: np.ndarray | None = None  # the interior point's Newton steps per row, last solve
-        self._warm_up()
-
-    def _warm_up(self) -> None:
-        """One kernel call on a trivial model (``H = I``, ``g₀ = 0``): numba loads the compiled kernel here (or,
-        once per install, compiles it), at construction, so that the first solve runs at speed."""
-        n = self.problem.hu * 6
-        self._kernel_step(np.eye(n, dtype=self.dtype)[None], np.zeros((1, n), dtype=self.dtype),
-                          np.zeros((1, n), dtype=self.dtype), np.zeros((1, 6), dtype=self.dtype))
-        self.warm_start = self.newton_steps = None
+        qp_kernel.warm_up(self.dtype)  # the kernel loaded (or compiled) now, so that the first solve runs at speed
 
     @staticmethod
     def of(problem: NMPCProblem) -> "_NumpySolver":

@@ -478,3 +478,19 @@ def check_set(H, g0, lo, hi, state, use, rel: float, release_tol: float):
     ok = _check(H, L, g0, free, lo, hi, np.array(state, dtype=np.int64), use, rel, release_tol, delta, corrected,
                 scratch["vecs"], scratch["idx"], scratch["F"], scratch["M"], scratch["LM"])
     return delta, ok, corrected
+
+
+def warm_up(dtype=np.float64) -> None:
+    """Load the compiled kernel for ``dtype`` (compiling and caching it, once per install, where no cache
+    has it yet: about 13 s): one call on a trivial model of one sample (``H = I``, ``g₀ = 0``, unit limits)."""
+    dtype = np.dtype(dtype)
+    n, k = 6, 24
+    live = np.arange(k)
+    f = lambda *shape: np.zeros(shape, dtype=dtype)  # noqa: E731
+    out = {"warm": f(1, 2 * k), "warm_ok": np.zeros(1, dtype=bool), "delta": f(1, n), "lo": f(1, 2 * n),
+           "hi": f(1, 2 * n), "found": np.zeros((1, 2 * n), dtype=np.int64), "status": np.zeros(1, dtype=np.int64),
+           "steps": np.zeros(1, dtype=np.int64)}
+    box_rate_step(np.eye(n, dtype=dtype)[None], f(1, n), f(1, n), f(1, 6), -np.ones(2 * n, dtype=dtype),
+                  np.ones(2 * n, dtype=dtype), np.ones(2 * n, dtype=bool), live % (2 * n),
+                  np.where(live < 2 * n, 1.0, -1.0).astype(dtype), 1e-12, 1e-9, 0.03, 40, 2, **out,
+                  **workspace(1, n, k, dtype))
