@@ -142,6 +142,22 @@ def test_prime_rejects_short_mismatched_or_non_finite_prehistory(bad):
         pred.prime(bad, bad)
 
 
+def test_controller_primes_at_reset_where_the_prehistory_fits_the_batch():
+    """The pre-history is handed to ``prime`` by ``reset`` (so the first step costs what the others do):
+    at construction (B = 1) a one-row pre-history primes at once, a two-row one waits for ``reset(2)``;
+    the primed histories are the pre-history's last samples either way."""
+    A, B, c, y, u = _arx_record(20)
+    for rows in (1, 2):
+        past = (y[None, :10].expand(rows, 10, 6), u[None, :10].expand(rows, 10, 6))
+        ctrl = NMPCController(NMPCProblem(LinearPredictor(A, B, c), hp=3, hu=2, solver="gauss_newton"),
+                              prehistory=past)
+        pred = ctrl.problem.predictor
+        assert (pred.pose_hist is None) == (rows == 2)
+        ctrl.reset(2)
+        torch.testing.assert_close(pred.pose_hist, y[None, 10 - pred.n_y : 10].expand(2, pred.n_y, 6))
+        torch.testing.assert_close(pred.force_hist, u[None, 10 - pred.n_u : 9].expand(2, pred.n_u - 1, 6))
+
+
 def test_prehistory_needs_a_predictor_that_can_take_it():
     class NoPrime(PlantPredictor):
         prime = None

@@ -503,9 +503,11 @@ class NMPCController:
         error is always measured against ``w``.
     prehistory
         ``(poses, forces)``, each ``(B or 1, L, 6)``: ``y(−L) … y(−1)`` and ``u(−L) … u(−1)``, handed to
-        the predictor's ``prime`` at the first step after every ``reset``, so that its history (and
-        recurrent state) starts consistent with a plant already moving; ``forces[:, -1]`` should be
-        ``initial_force``. None (default): the predictor assumes the plant at rest before the first step.
+        the predictor's ``prime`` by every ``reset`` (at the first step instead where its rows do not fit
+        the batch of that ``reset``, e.g. the construction's ``B = 1``), so that its history (and
+        recurrent state) starts consistent with a plant already moving, and the first step costs what the
+        others do; ``forces[:, -1]`` should be ``initial_force``. None (default): the predictor assumes the
+        plant at rest before the first step.
     disturbance_gain
         ``κ ∈ [0, 1]``, offset-free tracking (0, the default: off). The one-step prediction error
         ``e(t) = y(t) − ŷ(t|t−1)`` (the previous solve's first prediction) is filtered,
@@ -543,13 +545,19 @@ class NMPCController:
     def reset(self, batch: int = 1) -> None:
         self.problem.predictor.reset(batch)
         _NumpySolver.of(self.problem).warm_start = None  # each run starts the interior point cold
-        self._prime_pending = self.prehistory is not None  # primed at the first step (the batch is known then)
+        self._prime_pending = self.prehistory is not None
+        if self._prime_pending and self.prehistory[0].shape[0] in (1, batch):  # (else at the first step)
+            self._prime()
         self._plan: np.ndarray | None = None  # (B, H_u, 6) last plan (or the hold)
         self._last: np.ndarray | None = None  # (B, 6) forces returned last
         self.output_violations = 0  # predicted output-bound violations, summed over steps
         self.fallbacks = 0  # batch rows that held u(t−1) instead of the solution, summed over steps
         self.disturbance: Tensor | None = None  # (B, 6) the estimate d(t) (disturbance_gain > 0)
         self._predicted: np.ndarray | None = None  # (B, 6) ŷ(t+1|t) of the last solve (NaN: none)
+
+    def _prime(self) -> None:
+        self.problem.predictor.prime(*self.prehistory)
+        self._prime_pending = False
 
     def _previous_force(self, measurement: Measurement) -> np.ndarray:
         """``u(t−1)`` (B, 6) put inside the box: the measurement's ``last_forces``, its non-finite entries the forces
@@ -599,8 +607,7 @@ class NMPCController:
         result, error = None, ""
         ok = np.zeros(batch, dtype=bool)
         if self._prime_pending:  # outside the fallback: a pre-history that does not fit is a configuration error
-            p.predictor.prime(*self.prehistory)
-            self._prime_pending = False
+            self._prime()
         try:
             previous = torch.from_numpy(u_prev)
             p.predictor.observe(measurement, previous)
