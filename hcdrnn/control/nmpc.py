@@ -937,7 +937,8 @@ class _NumpySolver:
 
     def _kernel_step(self, H, g0, Uf, u_prev):
         """:func:`qp_kernel.box_rate_step` on this solver's limits, its scratch and warm start kept per batch
-        size and dtype: ``(δ, lo, hi, the named set, status)`` (the kernel's buffers, valid until the next call)."""
+        size and dtype: ``(δ, lo, hi, the named set, status)`` (the kernel's buffers, valid until the next call;
+        so one solver serves one thread, as the predictors' sensitivity workspaces do)."""
         batch, n = g0.shape
         key = (batch, n, H.dtype)
         if self._work is None or self._work[0] != key:
