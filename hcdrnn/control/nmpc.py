@@ -704,8 +704,8 @@ class _QP(NamedTuple):
     hi: np.ndarray
     g0: np.ndarray  # (B, n) ½∇ at δ = 0, Aᵀr
     H: np.ndarray  # (B, n, n) AᵀA + λI
-    R0: np.ndarray | None  # (B, n, n) A = Q₀R₀ (for the rounds only)
-    b0: np.ndarray | None  # (B, n) Q₀ᵀr
+    R0: np.ndarray  # (B, n, n) A = Q₀R₀
+    b0: np.ndarray  # (B, n) Q₀ᵀr
     sqrt_damping: float
     rel: float  # activity and blocking tolerance (relative)
     release_tol: float  # multiplier release tolerance (relative)
@@ -765,9 +765,8 @@ class _NumpySolver:
         self.cols = np.tile(b["free"].numpy(), problem.hu).astype(self.dtype)  # free columns of A
         self.eye = np.eye(n, dtype=self.dtype)
         self.CCt = k["CCt"].numpy()
-        live = np.flatnonzero(np.tile(self.use, 2) & np.isfinite(np.concatenate([self.lower, self.upper])))
-        # the interior point's G δ − h ≥ 0: the limits that can bind, C's row and +1 (lower) or −1 (upper)
-        self._rows, self._sign = live % (2 * n), np.where(live < 2 * n, 1.0, -1.0).astype(self.dtype)
+        live = np.tile(self.use, 2) & np.isfinite(np.concatenate([self.lower, self.upper]))  # limits that can bind
+        self._rows, self._sign = qp_kernel.inequalities(live, self.dtype)
         self._use2 = np.ascontiguousarray(np.tile(self.use, 2))  # (2n,) the rows of optimised legs
         self._work = None  # the kernel's buffers: (key, outputs, scratch)
         self.warm_start: np.ndarray | None = None  # the rows whose last solve left a warm start (B,), or None
@@ -943,11 +942,7 @@ class _NumpySolver:
         key = (batch, n, H.dtype)
         if self._work is None or self._work[0] != key:
             k = self._rows.size
-            out = {"warm": np.zeros((batch, 2 * k), dtype=H.dtype), "warm_ok": np.zeros(batch, dtype=bool),
-                   "delta": np.zeros((batch, n), dtype=H.dtype), "lo": np.zeros((batch, 2 * n), dtype=H.dtype),
-                   "hi": np.zeros((batch, 2 * n), dtype=H.dtype), "found": np.zeros((batch, 2 * n), dtype=np.int64),
-                   "status": np.zeros(batch, dtype=np.int64), "steps": np.zeros(batch, dtype=np.int64)}
-            self._work = (key, out, qp_kernel.workspace(batch, n, k, H.dtype))
+            self._work = (key, qp_kernel.outputs(batch, n, k, H.dtype), qp_kernel.workspace(batch, n, k, H.dtype))
         _, out, scratch = self._work
         if self.warm_start is None:
             out["warm_ok"][:] = False

@@ -464,6 +464,22 @@ def workspace(batch: int, n: int, k: int, dtype) -> dict[str, np.ndarray]:
             "M": np.zeros((2 * n, 2 * n), dtype=dtype), "LM": np.zeros((2 * n, 2 * n), dtype=dtype)}
 
 
+def outputs(batch: int, n: int, k: int, dtype) -> dict[str, np.ndarray]:
+    """The output arrays of :func:`box_rate_step` (``warm``, ``warm_ok`` in and out) for ``batch`` rows, ``n``
+    variables and ``k`` live limits; no warm start yet."""
+    return {"warm": np.zeros((batch, 2 * k), dtype=dtype), "warm_ok": np.zeros(batch, dtype=bool),
+            "delta": np.zeros((batch, n), dtype=dtype), "lo": np.zeros((batch, 2 * n), dtype=dtype),
+            "hi": np.zeros((batch, 2 * n), dtype=dtype), "found": np.zeros((batch, 2 * n), dtype=np.int64),
+            "status": np.zeros(batch, dtype=np.int64), "steps": np.zeros(batch, dtype=np.int64)}
+
+
+def inequalities(live: np.ndarray, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """The interior point's ``G δ − h ≥ 0`` from the mask ``live`` (4n,) of the limits that can bind (the
+    lower bounds of ``C δ``, then its upper ones): each one's row of ``C`` and sign (+1 lower, −1 upper)."""
+    index, rows = np.flatnonzero(live), live.size // 2
+    return index % rows, np.where(index < rows, 1.0, -1.0).astype(dtype)
+
+
 def check_set(H, g0, lo, hi, state, use, rel: float, release_tol: float):
     """The range-space check (:func:`_check`) of one model's working set ``state`` (2n; −1 at a lower bound, +1
     at an upper one), for tests and diagnostics: ``(δ, ok, corrected set)``."""
@@ -484,13 +500,9 @@ def warm_up(dtype=np.float64) -> None:
     """Load the compiled kernel for ``dtype`` (compiling and caching it, once per install, where no cache
     has it yet: about 13 s): one call on a trivial model of one sample (``H = I``, ``g₀ = 0``, unit limits)."""
     dtype = np.dtype(dtype)
-    n, k = 6, 24
-    live = np.arange(k)
-    f = lambda *shape: np.zeros(shape, dtype=dtype)  # noqa: E731
-    out = {"warm": f(1, 2 * k), "warm_ok": np.zeros(1, dtype=bool), "delta": f(1, n), "lo": f(1, 2 * n),
-           "hi": f(1, 2 * n), "found": np.zeros((1, 2 * n), dtype=np.int64), "status": np.zeros(1, dtype=np.int64),
-           "steps": np.zeros(1, dtype=np.int64)}
-    box_rate_step(np.eye(n, dtype=dtype)[None], f(1, n), f(1, n), f(1, 6), -np.ones(2 * n, dtype=dtype),
-                  np.ones(2 * n, dtype=dtype), np.ones(2 * n, dtype=bool), live % (2 * n),
-                  np.where(live < 2 * n, 1.0, -1.0).astype(dtype), 1e-12, 1e-9, 0.03, 40, 2, **out,
-                  **workspace(1, n, k, dtype))
+    n, k = 6, 24  # one sample of six legs, its 4n limits
+    rows, sign = inequalities(np.ones(4 * n, dtype=bool), dtype)  # every limit finite: k = 4n
+    box_rate_step(np.eye(n, dtype=dtype)[None], np.zeros((1, n), dtype=dtype), np.zeros((1, n), dtype=dtype),
+                  np.zeros((1, 6), dtype=dtype), -np.ones(2 * n, dtype=dtype), np.ones(2 * n, dtype=dtype),
+                  np.ones(2 * n, dtype=bool), rows, sign, 1e-12, 1e-9, 0.03, 40, 2,  # (the solver's argument types)
+                  **outputs(1, n, k, dtype), **workspace(1, n, k, dtype))
